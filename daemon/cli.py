@@ -1,0 +1,308 @@
+"""`bento-lfd`: the one console script (DESIGN "Contracts", CLI).
+
+Exit codes: 0 ok; 2 usage or configuration error (the message names the key or file);
+1 runtime failure. Bad input never produces a traceback; set BENTO_LFD_DEBUG=1 to see one for
+an internal error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, NoReturn
+
+from daemon.config import Config, ConfigError, load
+
+log = logging.getLogger("bento_lfd")
+
+EXIT_OK, EXIT_RUNTIME, EXIT_USAGE = 0, 1, 2
+
+
+class UsageError(Exception):
+    """Bad arguments or input files: exit 2 with the message."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        self.print_usage(sys.stderr)
+        raise UsageError(f"{self.prog}: {message}")
+
+
+# ---------------------------------------------------------------------------------------------
+# helpers
+
+def _config(args: argparse.Namespace) -> Config:
+    return load(getattr(args, "config", None))
+
+
+class Progress:
+    """A one-line progress bar on stderr, only when stderr is a terminal and not --json."""
+
+    def __init__(self, label: str, enabled: bool) -> None:
+        self.label = label
+        self.enabled = enabled and sys.stderr.isatty()
+        self.t0 = time.perf_counter()
+
+    def __call__(self, done: int, total: int) -> None:
+        if not self.enabled:
+            return
+        frac = done / total if total else 1.0
+        bar = "#" * int(frac * 30)
+        sys.stderr.write(f"\r{self.label} [{bar:<30}] {frac * 100:5.1f}% "
+                         f"{time.perf_counter() - self.t0:6.1f} s")
+        if done >= total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def _read_demo(path: str, cfg: Config) -> Any:
+    from policy.demonstration import DemonstrationError, read_csv
+
+    p = Path(path)
+    if p.is_dir():
+        raise UsageError(f"{p}: recording directories are read once the daemon writes them "
+                         f"(`bento-lfd export` will convert them); give a demonstration CSV")
+    joints = list(cfg.policy.joints)
+    limits = {j: cfg.joint_limits(j) for j in joints}
+    try:
+        return read_csv(p, joints=joints, limits=limits, tick_s=cfg.daemon.tick_s)
+    except DemonstrationError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def _print_json(obj: Any) -> None:
+    print(json.dumps(obj, indent=2, allow_nan=False))
+
+
+# ---------------------------------------------------------------------------------------------
+# train / evaluate / simulate demonstration
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from daemon import learners
+    from policy.training import Replay, train, warm_up
+
+    cfg = _config(args)
+    minutes = cfg.training.minutes if args.minutes is None else args.minutes
+    if not (math.isfinite(minutes) and minutes > 0):
+        raise UsageError(f"--minutes must be > 0, got {minutes}")
+    seed = cfg.training.seed if args.seed is None else args.seed
+    if seed < 0:
+        raise UsageError(f"--seed must be >= 0, got {seed}")
+    demo = _read_demo(args.demo, cfg)
+    setup = learners.setup_from_config(cfg)
+    warm_up()
+    bank = setup.new_bank()
+    replay = Replay(demo, setup.joints, setup.space, setup.coder, setup.params, bank,
+                    setup.tick_s, setup.hold_s, setup.bounds, seed=seed)
+    progress = Progress("training", not args.json)
+    result = train(replay, minutes, cfg.training.window_s, progress=progress)
+    curve = [{"window_end_s": round((w + 1) * result.window_s, 6),
+              "mae": {j: float(result.curve[w, k, 0]) for k, j in enumerate(setup.joints)}}
+             for w in range(result.curve.shape[0])]
+    summary = {"ticks": result.ticks, "seconds": result.seconds,
+               "wall_s": result.wall_s, "realtime_factor": result.realtime_factor,
+               "seed": seed, "minutes": minutes, "demonstration": str(args.demo),
+               "demonstration_rows": len(demo.t), "curve": curve}
+    try:
+        learners.save(args.out, setup, bank, summary)
+    except ValueError as exc:  # a diverged learner is refused rather than saved
+        log.error("%s: weights not saved: %s", args.out, exc)
+        return EXIT_RUNTIME
+    if args.json:
+        _print_json({**summary, "weights": str(args.out)})
+    else:
+        first, last = curve[0]["mae"], curve[-1]["mae"]
+        print(f"trained {minutes:g} min of experience ({result.ticks} ticks) in "
+              f"{result.wall_s:.2f} s: {result.realtime_factor:,.0f}x real time")
+        print(f"{'joint':<12} {'first window':>14} {'last window':>13}   (mean |error|, rad)")
+        for j in setup.joints:
+            print(f"{j:<12} {first[j]:>14.4f} {last[j]:>13.4f}")
+        print(f"weights written to {args.out}")
+    return EXIT_OK
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from daemon import learners
+    from policy.evaluation import evaluate
+    from policy.training import warm_up
+    from policy.weights import WeightsError
+
+    cfg = _config(args)
+    demo = _read_demo(args.demo, cfg)
+    setup = learners.setup_from_config(cfg)
+    try:
+        bank, _meta = learners.load(args.weights, setup)
+    except WeightsError as exc:
+        raise UsageError(str(exc)) from None
+    warm_up()
+    ev = evaluate(demo, setup.joints, bank, setup.coder, setup.params, setup.space,
+                  setup.bounds, setup.tick_s, setup.hold_s, cfg.training.window_s,
+                  seed=cfg.training.seed)
+    if args.plot:
+        from daemon.plots import PlotUnavailable, plot_trajectories
+
+        try:
+            plot_trajectories(ev, args.plot)
+        except PlotUnavailable as exc:
+            raise UsageError(str(exc)) from None
+    if args.json:
+        _print_json(ev.as_json())
+    else:
+        print(f"{'joint':<12} {'ACRL sampled':>13} {'ACRL greedy':>12} {'reactive':>9}"
+              "   (mean |error|, rad)")
+        for j, e in ev.summary().items():
+            print(f"{j:<12} {e.acrl_mae:>13.4f} {e.acrl_greedy_mae:>12.4f} "
+                  f"{e.reactive_mae:>9.4f}")
+        if args.plot:
+            print(f"trajectories plotted to {args.plot}")
+    return EXIT_OK
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    if args.what != "demonstration":
+        return _not_built(f"simulate {args.what}")
+    from daemon.synthetic import generate_demonstration
+    from policy.demonstration import write_csv
+
+    if args.out is None:
+        raise UsageError("simulate demonstration: --out FILE.csv is required")
+    if not (math.isfinite(args.seconds) and args.seconds > 0):
+        raise UsageError(f"--seconds must be > 0, got {args.seconds}")
+    if args.seed < 0:
+        raise UsageError(f"--seed must be >= 0, got {args.seed}")
+    cfg = _config(args)
+    try:
+        demo = generate_demonstration(cfg, args.seconds, args.seed)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    write_csv(demo, args.out)
+    print(f"wrote {len(demo.t)} rows ({args.seconds:g} s, seed {args.seed}) to {args.out}")
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------------------
+# not built yet
+
+def _not_built(what: str) -> int:
+    print(f"bento-lfd {what}: not built yet in this version of bento-lfd", file=sys.stderr)
+    return EXIT_USAGE
+
+
+def _stub(name: str) -> Callable[[argparse.Namespace], int]:
+    def run(args: argparse.Namespace) -> int:
+        if getattr(args, "config", None):
+            _config(args)  # a bad configuration is still reported as such
+        return _not_built(name)
+
+    return run
+
+
+# ---------------------------------------------------------------------------------------------
+# parser
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="bento-lfd", description="Teach a myoelectric prosthesis by demonstration "
+                "with the intact arm (actor-critic reinforcement learning).")
+    p.add_argument("--log-level", default=None, choices=["debug", "info", "warning", "error"],
+                   help="logging threshold (default: the configuration's daemon.log_level)")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+
+    def cfg_arg(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument("--config", metavar="F", help="configuration file laid over the "
+                        "embedded defaults (simulated devices)")
+
+    s = sub.add_parser("demo", help="all three phases on simulated hardware")
+    s.add_argument("--out", metavar="DIR", default="bento-lfd-demo")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=_stub("demo"))
+
+    s = sub.add_parser("run", help="the daemon (what systemd runs)")
+    cfg_arg(s)
+    s.add_argument("--mode", choices=["record", "learn", "deploy"], default="deploy")
+    s.add_argument("--duration", type=float, metavar="S")
+    s.add_argument("--record", metavar="DIR")
+    s.add_argument("--weights", metavar="F")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=_stub("run"))
+
+    s = sub.add_parser("train", help="Phase II: learn from a demonstration")
+    s.add_argument("demo", metavar="DEMO", help="demonstration CSV")
+    s.add_argument("--out", metavar="WEIGHTS", required=True)
+    cfg_arg(s)
+    s.add_argument("--minutes", type=float, default=None,
+                   help="minutes of experience (default: training.minutes, 45)")
+    s.add_argument("--seed", type=int, default=None)
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_train)
+
+    s = sub.add_parser("evaluate", help="replay a held-out demonstration with learned weights")
+    s.add_argument("demo", metavar="DEMO", help="demonstration CSV")
+    s.add_argument("--weights", metavar="WEIGHTS", required=True)
+    cfg_arg(s)
+    s.add_argument("--json", action="store_true")
+    s.add_argument("--plot", metavar="FILE", help="write a PNG of target and achieved angles")
+    s.set_defaults(func=cmd_evaluate)
+
+    s = sub.add_parser("export", help="tick-rate demonstration table of a recording")
+    s.add_argument("recording", metavar="RECORDING")
+    s.add_argument("--out", metavar="FILE.csv", required=True)
+    s.set_defaults(func=_stub("export"))
+
+    s = sub.add_parser("probe", help="report what the configured devices answer")
+    cfg_arg(s)
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=_stub("probe"))
+
+    s = sub.add_parser("simulate", help="serve simulated devices, or write a demonstration")
+    s.add_argument("what", choices=["arm", "emg", "glove", "all", "demonstration"])
+    cfg_arg(s)
+    s.add_argument("--out", metavar="FILE.csv")
+    s.add_argument("--seconds", type=float, default=300.0)
+    s.add_argument("--seed", type=int, default=0)
+    s.set_defaults(func=cmd_simulate)
+
+    s = sub.add_parser("calibrate", help="guided EMG or glove calibration")
+    s.add_argument("what", choices=["emg", "glove"])
+    cfg_arg(s)
+    s.set_defaults(func=lambda a: _stub(f"calibrate {a.what}")(a))
+
+    s = sub.add_parser("status", help="ask the running daemon")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=_stub("status"))
+    return p
+
+
+def _setup_logging(level: str) -> None:
+    logging.basicConfig(level=getattr(logging, level.upper()), stream=sys.stderr,
+                        format="%(levelname)s %(name)s: %(message)s")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        _setup_logging(args.log_level or "info")
+        return int(args.func(args))
+    except (UsageError, ConfigError) as exc:
+        print(f"bento-lfd: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        return 130
+    except Exception as exc:  # an internal error: one clear line, not a traceback
+        if os.environ.get("BENTO_LFD_DEBUG"):
+            raise
+        print(f"bento-lfd: internal error: {type(exc).__name__}: {exc} "
+              "(set BENTO_LFD_DEBUG=1 for a traceback)", file=sys.stderr)
+        return EXIT_RUNTIME
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,476 @@
+"""The one configuration file, parsed once into frozen dataclasses.
+
+The dataclass defaults below *are* the embedded default configuration (simulated devices);
+`config.toml` at the repository root spells the same values out and a test keeps the two equal.
+A user's file is laid over the defaults table by table: a key it leaves out keeps its default.
+Every unknown key, wrong type or impossible value is a `ConfigError` naming the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, get_args, get_origin, get_type_hints
+
+TAU_TWO_PI_TICKS = 2.0 * math.pi / 4096.0  # Dynamixel MX: 4096 ticks per revolution
+
+
+class ConfigError(ValueError):
+    """A configuration problem; the message names the file and the key."""
+
+
+Check = Callable[[Any], str | None]
+
+
+def _positive(v: Any) -> str | None:
+    return None if v > 0 else "must be > 0"
+
+
+def _non_negative(v: Any) -> str | None:
+    return None if v >= 0 else "must be >= 0"
+
+
+def _unit_interval(v: Any) -> str | None:
+    return None if 0.0 <= v <= 1.0 else "must be within [0, 1]"
+
+
+def _open_unit(v: Any) -> str | None:
+    return None if 0.0 < v < 1.0 else "must be within (0, 1)"
+
+
+def _port(v: Any) -> str | None:
+    return None if 0 <= v <= 65535 else "must be a TCP port number (0-65535)"
+
+
+def _one_of(*choices: Any) -> Check:
+    def check(v: Any) -> str | None:
+        return None if v in choices else "must be one of " + ", ".join(repr(c) for c in choices)
+
+    return check
+
+
+def _each(check: Check) -> Check:
+    def each(values: Any) -> str | None:
+        for v in values:
+            problem = check(v)
+            if problem:
+                return f"every element {problem} (got {v!r})"
+        return None
+
+    return each
+
+
+def _non_empty(v: Any) -> str | None:
+    return None if len(v) > 0 else "must not be empty"
+
+
+def opt(default: Any, doc: str, unit: str = "", check: Check | None = None) -> Any:
+    """A documented configuration key (the README table is generated from these)."""
+    meta = {"doc": doc, "unit": unit, "check": check}
+    if isinstance(default, list | dict):
+        return field(default_factory=lambda: type(default)(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    tick_s: float = opt(0.040, "learning tick: arm read, learner update, elbow command", "s",
+                        _positive)
+    action_hold_s: float = opt(0.075, "how long a sampled learner action persists", "s",
+                               _positive)
+    event_loop: str = opt("uvloop", "asyncio event loop; falls back to the standard loop "
+                          "when uvloop is missing", "", _one_of("uvloop", "asyncio"))
+    realtime_priority: int = opt(0, "SCHED_FIFO priority for the daemon (1-99); 0 leaves the "
+                                 "normal scheduler", "", lambda v: None if 0 <= v <= 99
+                                 else "must be within 0..99")
+    lock_memory: bool = opt(False, "mlockall() the process so it never pages during control")
+    state_dir: str = opt("", "directory for recordings, weights and the status socket; "
+                         "empty: $STATE_DIRECTORY, else ./bento-lfd-state")
+    status_socket: str = opt("status.sock", "status socket path (relative to state_dir)")
+    log_level: str = opt("info", "logging threshold", "",
+                         _one_of("debug", "info", "warning", "error"))
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    max_velocity: float = opt(2.0, "bound on every joint velocity command", "rad/s",
+                              _positive)
+    emg_stale_s: float = opt(0.100, "EMG older than this stops the elbow", "s", _positive)
+    arm_stale_s: float = opt(0.100, "arm feedback older than this stops every joint", "s",
+                             _positive)
+    on_stop: str = opt("hold", "after a stop at shutdown: hold position with torque or "
+                       "switch torque off", "", _one_of("hold", "torque_off"))
+
+
+@dataclass(frozen=True)
+class JointConfig:
+    id: int = opt(1, "servo ID on the bus (or CANopen node id)", "", _positive)
+    min_rad: float = opt(0.0, "lower position limit", "rad")
+    max_rad: float = opt(2.0 * math.pi, "upper position limit", "rad")
+    max_velocity: float = opt(2.0, "this joint's velocity limit (the gate uses the smaller "
+                              "of this and [safety] max_velocity)", "rad/s", _positive)
+    direction: int = opt(1, "+1, or -1 for a servo mounted reversed", "", _one_of(1, -1))
+
+
+def _joint(servo_id: int, lo_ticks: int, hi_ticks: int, direction: int = 1) -> Any:
+    # Bento Arm defaults from brachIOplexus, position ticks x 2*pi/4096, rounded to 1 mrad.
+    return field(default_factory=lambda: JointConfig(
+        id=servo_id,
+        min_rad=round(lo_ticks * TAU_TWO_PI_TICKS, 3),
+        max_rad=round(hi_ticks * TAU_TWO_PI_TICKS, 3),
+        direction=direction,
+    ))
+
+
+@dataclass(frozen=True)
+class JointsConfig:
+    shoulder: JointConfig = _joint(1, 1028, 3073)
+    elbow: JointConfig = _joint(2, 1784, 2570)
+    wrist_rot: JointConfig = _joint(3, 1028, 3073)
+    wrist_flex: JointConfig = _joint(4, 790, 3328)
+    hand: JointConfig = _joint(5, 1928, 2800)
+
+    def names(self) -> tuple[str, ...]:
+        return tuple(f.name for f in dataclasses.fields(self))
+
+    def get(self, name: str) -> JointConfig:
+        return getattr(self, name)
+
+
+@dataclass(frozen=True)
+class ArmConfig:
+    driver: str = opt("sim", "arm driver", "", _one_of("sim", "dynamixel", "canopen"))
+    port: str = opt("/dev/ttyUSB0", "serial port of the USB2Dynamixel/U2D2")
+    baud: int = opt(1_000_000, "bus baud rate", "bit/s", _positive)
+    protocol: int = opt(1, "Dynamixel protocol version", "", _one_of(1, 2))
+    joints: JointsConfig = field(default_factory=JointsConfig,
+                                 metadata={"doc": "per-joint tables", "unit": "", "check": None})
+
+
+@dataclass(frozen=True)
+class EmgConfig:
+    driver: str = opt("sim", "EMG source", "", _one_of("sim", "trigno"))
+    host: str = opt("127.0.0.1", "Trigno Control Utility host")
+    command_port: int = opt(50040, "SDK command port", "", _port)
+    emg_port: int = opt(50043, "EMG data port (50041 on legacy base stations)", "", _port)
+    aux_port: int = opt(50044, "AUX/IMU data port (50042 on legacy base stations)", "", _port)
+    biceps: list[int] = opt([1, 2], "sensor slots (1-16) on the control arm's biceps, "
+                            "averaged", "", _each(lambda v: None if 1 <= v <= 16
+                                                  else "must be a slot 1..16"))
+    triceps: list[int] = opt([3, 4], "sensor slots (1-16) on the control arm's triceps, "
+                             "averaged", "", _each(lambda v: None if 1 <= v <= 16
+                                                   else "must be a slot 1..16"))
+    wrist_imu: int = opt(5, "sensor slot of the training-wrist IMU", "",
+                         lambda v: None if 1 <= v <= 16 else "must be a slot 1..16")
+    tau: float = opt(0.037, "per-sample smoothing factor of the rectified EMG", "",
+                     _open_unit)
+    rest: float = opt(0.0, "default rest level of smoothed |EMG| (used when no calibration "
+                      "file is given)", "V", _non_negative)
+    mvc: float = opt(1.0, "default maximum-contraction level of smoothed |EMG|", "V",
+                     _positive)
+    calibration: str = opt("", "per-channel normalisation file from `bento-lfd calibrate "
+                           "emg`; empty: use rest/mvc")
+
+
+@dataclass(frozen=True)
+class ElbowConfig:
+    gain: float = opt(2.0, "elbow velocity per unit of normalised biceps-minus-triceps EMG",
+                      "rad/s", _positive)
+    deadband: float = opt(0.05, "|EMG difference| below this gives no elbow motion", "",
+                          _unit_interval)
+
+
+@dataclass(frozen=True)
+class GloveConfig:
+    driver: str = opt("sim", "glove source", "", _one_of("sim", "cyberglove"))
+    port: str = opt("/dev/ttyUSB1", "glove serial port")
+    baud: int = opt(115200, "glove baud rate", "bit/s", _positive)
+    sensors: int = opt(18, "sensors per record", "", _one_of(18, 22))
+    rate_hz: float = opt(100.0, "streaming rate", "Hz", _positive)
+    calibration: str = opt("", "glove calibration JSON; empty: the shipped default")
+
+
+@dataclass(frozen=True)
+class TargetsConfig:
+    wrist_flex_offset: float = opt(math.pi, "wrist_flex target when the training wrist's "
+                                   "pitch is 0", "rad")
+    wrist_flex_gain: float = opt(1.0, "wrist_flex target per radian of training-wrist pitch",
+                                 "")
+    roll_offset: float = opt(math.pi, "added to the training-wrist roll (zero at the neutral "
+                             "pose) before the mirror: wrist_rot target = 2*pi - "
+                             "(roll_offset + roll)", "rad")
+    finger_sensors: list[int] = opt([4, 5, 6, 7], "glove sensors (0-based) averaged into "
+                                    "finger flexion; default index and middle MCP/PIP", "",
+                                    _each(_non_negative))
+    finger_closed_rad: float = opt(1.4, "mean finger flexion of a closed fist", "rad",
+                                   _positive)
+    hand_open_rad: float = opt(3.0, "hand joint angle for an open hand", "rad")
+    hand_closed_rad: float = opt(4.2, "hand joint angle for a closed hand", "rad")
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    joints: list[str] = opt(["wrist_flex", "wrist_rot", "hand"], "joints with an ACRL "
+                            "learner each", "", _non_empty)
+    tilings: int = opt(25, "offset tilings per resolution", "", _positive)
+    resolutions: list[int] = opt([4, 8], "tiles per input dimension, one tiling set each",
+                                 "", _each(lambda v: None if v >= 1 else "must be >= 1"))
+    memory: int = opt(2048, "hashed weight-vector length", "", _positive)
+    hash_seed: int = opt(20170717, "seed of the deterministic tile hash", "",
+                         _non_negative)
+    gamma: float = opt(0.96, "discount", "", _unit_interval)
+    lambda_: float = opt(0.7, "trace decay (TOML key `lambda`)", "", _unit_interval)
+    alpha_v: float = opt(0.1, "critic step size, divided by the active feature count m",
+                         "", _positive)
+    alpha_mu: float = opt(0.02, "actor mean step size, divided by m", "", _positive)
+    alpha_sigma_ratio: float = opt(0.25, "alpha_sigma = this x alpha_mu", "", _positive)
+    sigma_c: float = opt(1.0, "sigma scale: sigma = exp(w_sigma.x + log sigma_c)", "rad/s",
+                         _positive)
+    sigma_min: float = opt(0.01, "floor on sigma", "rad/s", _positive)
+    trace_cutoff: float = opt(1e-8, "traces below this become exactly zero (no subnormals)",
+                              "", _non_negative)
+    weights: str = opt("", "learned weights for deploy; empty: <state_dir>/weights.npz")
+
+
+@dataclass(frozen=True)
+class TrainingConfig:
+    minutes: float = opt(45.0, "experience per training run", "min", _positive)
+    window_s: float = opt(120.0, "learning-curve window", "s", _positive)
+    seed: int = opt(0, "random seed of a training run", "", _non_negative)
+
+
+@dataclass(frozen=True)
+class Config:
+    daemon: DaemonConfig = field(default_factory=DaemonConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    arm: ArmConfig = field(default_factory=ArmConfig)
+    emg: EmgConfig = field(default_factory=EmgConfig)
+    elbow: ElbowConfig = field(default_factory=ElbowConfig)
+    glove: GloveConfig = field(default_factory=GloveConfig)
+    targets: TargetsConfig = field(default_factory=TargetsConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    training: TrainingConfig = field(default_factory=TrainingConfig)
+    source: str = field(default="<defaults>", compare=False, metadata={"internal": True})
+
+    def joint_limits(self, name: str) -> tuple[float, float]:
+        j = self.arm.joints.get(name)
+        return j.min_rad, j.max_rad
+
+    def velocity_bound(self, name: str) -> float:
+        return min(self.safety.max_velocity, self.arm.joints.get(name).max_velocity)
+
+
+# TOML names that are Python keywords.
+_TOML_NAME = {"lambda_": "lambda"}
+
+
+def toml_name(attr: str) -> str:
+    return _TOML_NAME.get(attr, attr)
+
+
+def _type_name(tp: Any) -> str:
+    origin = get_origin(tp)
+    if origin is list:
+        return f"a list of {_type_name(get_args(tp)[0])}"
+    return {bool: "a boolean", int: "an integer", float: "a number", str: "a string"}.get(
+        tp, getattr(tp, "__name__", str(tp)))
+
+
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    origin = get_origin(tp)
+    if origin is list:
+        if not isinstance(value, list):
+            raise ConfigError(f"{key}: must be {_type_name(tp)}, got {value!r}")
+        inner = get_args(tp)[0]
+        return [_coerce(v, inner, f"{key}[{i}]") for i, v in enumerate(value)]
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+    elif tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif tp is float:
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            f = float(value)
+            if not math.isfinite(f):
+                raise ConfigError(f"{key}: must be a finite number, got {value!r}")
+            return f
+    elif tp is str and isinstance(value, str):
+        return value
+    raise ConfigError(f"{key}: must be {_type_name(tp)}, got {value!r}")
+
+
+def _build(cls: type, table: Mapping[str, Any], base: Any, prefix: str) -> Any:
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{prefix}: must be a table")
+    hints = get_type_hints(cls)
+    fields = {toml_name(f.name): f for f in dataclasses.fields(cls)
+              if not f.metadata.get("internal")}
+    for k in table:
+        if k not in fields:
+            where = f"{prefix}.{k}" if prefix else k
+            known = ", ".join(sorted(fields))
+            raise ConfigError(f"{where}: unknown key (known here: {known})")
+    values: dict[str, Any] = {}
+    for tname, f in fields.items():
+        key = f"{prefix}.{tname}" if prefix else tname
+        current = getattr(base, f.name)
+        tp = hints[f.name]
+        if tname not in table:
+            values[f.name] = current
+            continue
+        raw = table[tname]
+        if dataclasses.is_dataclass(tp):
+            values[f.name] = _build(tp, raw, current, key)
+            continue
+        v = _coerce(raw, tp, key)
+        check = f.metadata.get("check")
+        if check is not None:
+            problem = check(v)
+            if problem:
+                raise ConfigError(f"{key}: {problem}, got {raw!r}")
+        values[f.name] = v
+    return cls(**values)
+
+
+def _validate(cfg: Config) -> None:
+    d = cfg.daemon
+    if d.action_hold_s < d.tick_s:
+        raise ConfigError(f"daemon.action_hold_s: must be >= daemon.tick_s ({d.tick_s}), "
+                          f"got {d.action_hold_s}")
+    for name in cfg.arm.joints.names():
+        j = cfg.arm.joints.get(name)
+        key = f"arm.joints.{name}"
+        for attr in ("min_rad", "max_rad"):
+            v = getattr(j, attr)
+            if not 0.0 <= v <= 2.0 * math.pi:
+                raise ConfigError(f"{key}.{attr}: must be within [0, 2*pi] rad "
+                                  f"(one servo revolution), got {v}")
+        if j.min_rad >= j.max_rad:
+            raise ConfigError(f"{key}.min_rad: must be < max_rad ({j.max_rad}), "
+                              f"got {j.min_rad}")
+    ids = [cfg.arm.joints.get(n).id for n in cfg.arm.joints.names()]
+    for name in cfg.arm.joints.names():
+        if ids.count(cfg.arm.joints.get(name).id) > 1:
+            raise ConfigError(f"arm.joints.{name}.id: {cfg.arm.joints.get(name).id} is used "
+                              f"by more than one joint")
+    p = cfg.policy
+    seen: set[str] = set()
+    for i, name in enumerate(p.joints):
+        if name not in cfg.arm.joints.names():
+            raise ConfigError(f"policy.joints[{i}]: {name!r} is not a joint of [arm.joints] "
+                              f"({', '.join(cfg.arm.joints.names())})")
+        if name == "elbow":
+            raise ConfigError("policy.joints: the elbow is under the user's EMG control and "
+                              "cannot be learned")
+        if name in seen:
+            raise ConfigError(f"policy.joints[{i}]: {name!r} is listed twice")
+        seen.add(name)
+    if not p.resolutions:
+        raise ConfigError("policy.resolutions: must not be empty")
+    m = p.tilings * len(p.resolutions) + 1
+    if m > p.memory:
+        raise ConfigError(f"policy.memory: must be at least the active feature count "
+                          f"{m}, got {p.memory}")
+    e = cfg.emg
+    if e.mvc <= e.rest:
+        raise ConfigError(f"emg.mvc: must be > emg.rest ({e.rest}), got {e.mvc}")
+    overlap = set(e.biceps) & set(e.triceps)
+    if overlap:
+        raise ConfigError(f"emg.triceps: slot(s) {sorted(overlap)} are also biceps slots")
+    if not e.biceps:
+        raise ConfigError("emg.biceps: must name at least one sensor slot")
+    if not e.triceps:
+        raise ConfigError("emg.triceps: must name at least one sensor slot")
+    t = cfg.targets
+    lo, hi = cfg.joint_limits("hand")
+    for attr in ("hand_open_rad", "hand_closed_rad"):
+        v = getattr(t, attr)
+        if not lo <= v <= hi:
+            raise ConfigError(f"targets.{attr}: must be within the hand's limits "
+                              f"[{lo}, {hi}], got {v}")
+    if t.hand_open_rad == t.hand_closed_rad:
+        raise ConfigError("targets.hand_closed_rad: must differ from hand_open_rad")
+    if cfg.training.window_s < d.tick_s:
+        raise ConfigError("training.window_s: must be at least one tick")
+
+
+def from_mapping(table: Mapping[str, Any], source: str = "<mapping>",
+                 base: Config | None = None) -> Config:
+    """Lay `table` over `base` (default: the embedded defaults) and validate the result."""
+    base = base or Config()
+    try:
+        cfg = _build(Config, table, base, "")
+        cfg = dataclasses.replace(cfg, source=source)
+        _validate(cfg)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+    return cfg
+
+
+def load(path: str | Path | None = None) -> Config:
+    """The embedded defaults, or a configuration file laid over them."""
+    if path is None:
+        return Config()
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: configuration file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{p}: cannot read the configuration file ({exc})") from None
+    try:
+        table = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML ({exc})") from None
+    return from_mapping(table, str(p))
+
+
+def to_mapping(cfg: Config) -> dict[str, Any]:
+    """The configuration as plain TOML-shaped data (for manifests and weights files)."""
+
+    def conv(obj: Any) -> Any:
+        if dataclasses.is_dataclass(obj):
+            return {toml_name(f.name): conv(getattr(obj, f.name))
+                    for f in dataclasses.fields(obj) if not f.metadata.get("internal")}
+        if isinstance(obj, list):
+            return [conv(v) for v in obj]
+        return obj
+
+    return conv(cfg)
+
+
+def schema_rows() -> list[tuple[str, str, str, str, str]]:
+    """(key, type, default, unit, doc) for every key, in file order; feeds the README table."""
+    rows: list[tuple[str, str, str, str, str]] = []
+
+    def walk(cls: type, obj: Any, prefix: str) -> None:
+        hints = get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            if f.metadata.get("internal"):
+                continue
+            key = f"{prefix}.{toml_name(f.name)}" if prefix else toml_name(f.name)
+            tp = hints[f.name]
+            value = getattr(obj, f.name)
+            if dataclasses.is_dataclass(tp):
+                walk(tp, value, key)
+                continue
+            rows.append((key, _type_name(tp).split(" ", 1)[1], _toml_value(value),
+                         f.metadata.get("unit", ""), f.metadata.get("doc", "")))
+
+    walk(Config, Config(), "")
+    return rows
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return repr(v)

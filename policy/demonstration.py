@@ -1,0 +1,370 @@
+"""The demonstration table: one row per learning tick of a Phase I recording (DESIGN contract).
+
+Columns (header row first, comma-separated, any order, unknown extra columns ignored):
+
+========== ====== ============================================================
+``t``      s      tick time, strictly increasing
+``emg_diff``      normalised s̄BI − s̄TRI, in [−1, 1]
+``elbow``  rad    measured elbow angle
+``elbow_vel`` rad/s measured elbow velocity
+``target_J`` rad  demonstrated target of learned joint J (from the training arm)
+``J``      rad    optional: J's measured angle during the recording
+========== ====== ============================================================
+
+:func:`read_csv` validates everything a learner relies on and reports each problem as a
+:class:`DemonstrationError` whose message names the file, then the column and the CSV line
+number (the header is line 1). Measured joint columns are checked for finiteness only (a servo
+may overshoot a limit slightly); targets must lie within the joint limits when limits are
+given. A table needs at least two data rows (one time step). Blank lines are skipped.
+
+:func:`write_csv` writes atomically (temporary file, fsync, rename) with every float in full
+precision (``repr``: the shortest text that reads back to the same float).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import math
+import os
+import tempfile
+import warnings
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import NoReturn
+
+import numpy as np
+
+__all__ = ["REQUIRED_COLUMNS", "Demonstration", "DemonstrationError", "read_csv", "write_csv"]
+
+REQUIRED_COLUMNS = ("t", "emg_diff", "elbow", "elbow_vel")
+TARGET_PREFIX = "target_"
+TICK_TOLERANCE = (0.5, 1.5)  # allowed time step, as multiples of the expected tick
+
+
+class DemonstrationError(ValueError):
+    """A bad demonstration file; the message names the file, the column and the line."""
+
+
+def _vector(name: str, value: object) -> np.ndarray:
+    arr = np.array(value, dtype=np.float64)
+    if arr.ndim != 1:
+        raise ValueError(f"Demonstration.{name}: must be 1-D, got shape {arr.shape}")
+    arr.flags.writeable = False
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class Demonstration:
+    """A tick-rate demonstration: (T,) float64 columns, read-only copies.
+
+    ``targets`` maps each learned joint to its target column, in column order; ``measured``
+    maps some of those joints to their measured angles. ``source`` names where it came from.
+    """
+
+    t: np.ndarray
+    emg_diff: np.ndarray
+    elbow: np.ndarray
+    elbow_vel: np.ndarray
+    targets: dict[str, np.ndarray]
+    measured: dict[str, np.ndarray] = field(default_factory=dict)
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        for name in REQUIRED_COLUMNS:
+            object.__setattr__(self, name, _vector(name, getattr(self, name)))
+        targets = {str(j): _vector(f"targets[{j!r}]", v) for j, v in self.targets.items()}
+        measured = {str(j): _vector(f"measured[{j!r}]", v) for j, v in self.measured.items()}
+        for j in measured:
+            if j not in targets:
+                raise ValueError(f"Demonstration.measured[{j!r}]: joint has no target column")
+        n = self.t.size
+        for name, arr in [(c, getattr(self, c)) for c in REQUIRED_COLUMNS] + [
+                (TARGET_PREFIX + j, v) for j, v in targets.items()] + list(measured.items()):
+            if arr.size != n:
+                raise ValueError(f"Demonstration: column {name!r} has {arr.size} rows, "
+                                 f"t has {n}")
+        object.__setattr__(self, "targets", targets)
+        object.__setattr__(self, "measured", measured)
+
+    def __len__(self) -> int:
+        return int(self.t.size)
+
+    @property
+    def joints(self) -> tuple[str, ...]:
+        """The learned joints present, in column order."""
+        return tuple(self.targets)
+
+    @property
+    def duration(self) -> float:
+        """Time from the first to the last row [s]."""
+        return float(self.t[-1] - self.t[0]) if self.t.size else 0.0
+
+    @property
+    def tick(self) -> float:
+        """Median time step [s] (NaN with fewer than two rows)."""
+        return float(np.median(np.diff(self.t))) if self.t.size >= 2 else math.nan
+
+    def columns(self) -> list[tuple[str, np.ndarray]]:
+        """(CSV column name, values) in file order: required, then target_J and J per joint."""
+        cols = [(c, getattr(self, c)) for c in REQUIRED_COLUMNS]
+        for j, v in self.targets.items():
+            cols.append((TARGET_PREFIX + j, v))
+            if j in self.measured:
+                cols.append((j, self.measured[j]))
+        return cols
+
+    def slice(self, start: int | None = None, stop: int | None = None) -> Demonstration:
+        """Rows ``start:stop`` as a new demonstration (e.g. to hold out a test segment)."""
+        s = slice(start, stop)
+        return Demonstration(self.t[s], self.emg_diff[s], self.elbow[s], self.elbow_vel[s],
+                             {j: v[s] for j, v in self.targets.items()},
+                             {j: v[s] for j, v in self.measured.items()}, self.source)
+
+
+# ---------------------------------------------------------------------------------------------
+# validation shared by read and write
+
+
+def _fail(path: object, column: str | None, line: int | None, problem: str) -> NoReturn:
+    parts = [f"column {column!r}"] if column is not None else []
+    if line is not None:
+        parts.append(f"line {line}")
+    where = ", ".join(parts)
+    raise DemonstrationError(f"{path}: {where}: {problem}" if where else f"{path}: {problem}")
+
+
+def _check_values(path: object, cols: Sequence[tuple[str, np.ndarray]], lines: np.ndarray,
+                  joints: Sequence[str], limits: Mapping[str, tuple[float, float]] | None,
+                  tick_s: float | None) -> None:
+    """Finite values, increasing t, emg_diff in [-1, 1], targets in limits, tick spacing."""
+    by_name = dict(cols)
+    for name, v in cols:
+        bad = ~np.isfinite(v)
+        if bad.any():
+            i = int(np.argmax(bad))
+            _fail(path, name, int(lines[i]), f"value {float(v[i])!r} is not finite")
+    t = by_name["t"]
+    dt = np.diff(t)
+    if dt.size and (dt <= 0).any():
+        i = int(np.argmax(dt <= 0)) + 1
+        _fail(path, "t", int(lines[i]), f"time {float(t[i])!r} s does not increase "
+              f"(previous row: {float(t[i - 1])!r} s)")
+    d = by_name["emg_diff"]
+    out = (d < -1.0) | (d > 1.0)
+    if out.any():
+        i = int(np.argmax(out))
+        _fail(path, "emg_diff", int(lines[i]), f"value {float(d[i])!r} is outside [-1, 1]")
+    if limits:
+        for j in joints:
+            if j not in limits:
+                continue
+            lo, hi = (float(x) for x in limits[j])
+            v = by_name[TARGET_PREFIX + j]
+            out = (v < lo) | (v > hi)
+            if out.any():
+                i = int(np.argmax(out))
+                _fail(path, TARGET_PREFIX + j, int(lines[i]),
+                      f"target {float(v[i])!r} rad is outside the joint limits "
+                      f"[{lo}, {hi}] of {j}")
+    if tick_s is not None and dt.size:
+        lo, hi = TICK_TOLERANCE[0] * tick_s, TICK_TOLERANCE[1] * tick_s
+        slack = 1e-9 * tick_s  # times written as k*tick land a rounding error off the edge
+        out = (dt < lo - slack) | (dt > hi + slack)
+        if out.any():
+            i = int(np.argmax(out)) + 1
+            _fail(path, "t", int(lines[i]), f"time step {float(dt[i - 1])!r} s is far from "
+                  f"the tick {tick_s} s (allowed {lo:g}..{hi:g} s)")
+
+
+# ---------------------------------------------------------------------------------------------
+# read
+
+
+def _parse_column(path: object, name: str, cells: Sequence[str], lines: np.ndarray
+                  ) -> np.ndarray:
+    try:
+        return np.array(cells, dtype=np.float64)
+    except (ValueError, TypeError):
+        pass
+    for i, cell in enumerate(cells):  # slow path only to name the offending cell
+        try:
+            np.array([cell], dtype=np.float64)
+        except (ValueError, TypeError):
+            _fail(path, name, int(lines[i]), f"not a number: {cell!r}")
+    _fail(path, name, None, "cannot parse the column as numbers")
+
+
+def read_csv(
+    path: str | os.PathLike[str],
+    joints: Sequence[str] | None = None,
+    limits: Mapping[str, tuple[float, float]] | None = None,
+    tick_s: float | None = None,
+) -> Demonstration:
+    """Read and validate a demonstration CSV.
+
+    ``joints``: the learned joints whose ``target_J`` columns are required (default: every
+    ``target_*`` column present, at least one). ``limits``: joint → (min, max) rad; targets
+    outside are an error. ``tick_s``: the expected tick; any time step outside
+    [0.5, 1.5]·tick_s is an error. Every problem raises :class:`DemonstrationError`.
+    """
+    p = Path(path)
+    header, header_line = _read_header(p)
+    index: dict[str, int] = {}
+    for k, name in enumerate(header):
+        if not name:
+            _fail(p, f"#{k + 1}", header_line, "empty column name in the header")
+        if name in index:
+            _fail(p, name, header_line, "column name appears twice in the header")
+        index[name] = k
+    if joints is None:
+        joints = [n[len(TARGET_PREFIX):] for n in header
+                  if n.startswith(TARGET_PREFIX) and n != TARGET_PREFIX]
+        if not joints:
+            _fail(p, TARGET_PREFIX + "J", header_line,
+                  "no target column: at least one learned joint is required")
+    else:
+        joints = [str(j) for j in joints]
+        joints = sorted(joints, key=lambda j: index.get(TARGET_PREFIX + j, len(header)))
+    required = list(REQUIRED_COLUMNS) + [TARGET_PREFIX + j for j in joints]
+    for name in required:
+        if name not in index:
+            _fail(p, name, header_line, f"missing required column (header: {', '.join(header)})")
+    measured_names = [j for j in joints if j in index]
+    # Validate in file column order so the first problem reported is the leftmost.
+    wanted = sorted(required + measured_names, key=lambda n: index[n])
+
+    def build(values: Mapping[str, np.ndarray]) -> Demonstration:
+        return Demonstration(
+            values["t"], values["emg_diff"], values["elbow"], values["elbow_vel"],
+            {j: values[TARGET_PREFIX + j] for j in joints},
+            {j: values[j] for j in measured_names}, str(p))
+
+    # Fast path: numpy's C parser for a clean all-numeric table. Any problem at all (a parse
+    # failure, or a validation error whose line must be named) is left to the slow path.
+    table = _fast_table(p, header_line)
+    if table is not None and table.shape[0] >= 2 and table.shape[1] == len(header):
+        values = {n: np.ascontiguousarray(table[:, index[n]]) for n in wanted}
+        placeholder = np.arange(table.shape[0]) + header_line + 1
+        try:
+            _check_values(p, [(n, values[n]) for n in wanted], placeholder, joints, limits,
+                          tick_s)
+        except DemonstrationError:
+            pass
+        else:
+            return build(values)
+
+    rows, lines = _read_rows(p, header_line)
+    if len(rows) == 0:
+        raise DemonstrationError(f"{p}: no data rows after the header (line {header_line})")
+    width = len(header)
+    for row, line in zip(rows, lines, strict=True):
+        if len(row) != width:
+            col = header[len(row)] if len(row) < width else f"#{len(row)}"
+            _fail(p, col, line, f"row has {len(row)} cells, the header has {width} columns")
+    if len(rows) < 2:
+        raise DemonstrationError(f"{p}: line {lines[0]}: only one data row; a demonstration "
+                                 f"needs at least two (one time step)")
+    line_arr = np.asarray(lines, dtype=np.int64)
+    cells = list(zip(*rows, strict=True))
+    values = {name: _parse_column(p, name, cells[index[name]], line_arr) for name in wanted}
+    _check_values(p, [(n, values[n]) for n in wanted], line_arr, joints, limits, tick_s)
+    return build(values)
+
+
+@contextlib.contextmanager
+def _reading(p: Path) -> Iterator[None]:
+    """Turn every way reading can fail into a DemonstrationError naming the file."""
+    try:
+        yield
+    except FileNotFoundError:
+        raise DemonstrationError(f"{p}: demonstration file not found") from None
+    except IsADirectoryError:
+        raise DemonstrationError(f"{p}: is a directory, not a demonstration CSV") from None
+    except UnicodeDecodeError as exc:
+        raise DemonstrationError(f"{p}: not a UTF-8 text file ({exc.reason})") from None
+    except csv.Error as exc:
+        raise DemonstrationError(f"{p}: malformed CSV ({exc})") from None
+    except OSError as exc:
+        raise DemonstrationError(f"{p}: cannot read ({exc.strerror or exc})") from None
+
+
+def _blank(row: Sequence[str]) -> bool:
+    return not row or all(not c.strip() for c in row)
+
+
+def _read_header(p: Path) -> tuple[list[str], int]:
+    with _reading(p), open(p, newline="", encoding="utf-8-sig") as f:
+        reader = csv.reader(f)
+        for row in reader:
+            if not _blank(row):
+                return [c.strip() for c in row], reader.line_num
+    raise DemonstrationError(f"{p}: empty file (no header row)")
+
+
+def _read_rows(p: Path, header_line: int) -> tuple[list[list[str]], list[int]]:
+    """Data rows after the header, with the CSV line number each ends on."""
+    rows: list[list[str]] = []
+    lines: list[int] = []
+    with _reading(p), open(p, newline="", encoding="utf-8-sig") as f:
+        reader = csv.reader(f)
+        for row in reader:
+            if reader.line_num <= header_line or _blank(row):
+                continue
+            rows.append(row)
+            lines.append(reader.line_num)
+    return rows, lines
+
+
+def _fast_table(p: Path, header_line: int) -> np.ndarray | None:
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            table = np.loadtxt(p, delimiter=",", skiprows=header_line, comments=None,
+                               quotechar='"', dtype=np.float64, ndmin=2, encoding="utf-8-sig")
+    except Exception:  # the slow path reports what is wrong, with its line
+        return None
+    return table
+
+
+# ---------------------------------------------------------------------------------------------
+# write
+
+
+def write_csv(demo: Demonstration, path: str | os.PathLike[str]) -> None:
+    """Write ``demo`` atomically (temp file, fsync, rename) in full precision.
+
+    Non-finite values raise :class:`DemonstrationError` naming the column and the line they
+    would have had; nothing is written then. OS errors propagate (the target is untouched).
+    """
+    p = Path(path)
+    cols = demo.columns()
+    lines = np.arange(2, len(demo) + 2)
+    for name, v in cols:
+        bad = ~np.isfinite(v)
+        if bad.any():
+            i = int(np.argmax(bad))
+            _fail(p, name, int(lines[i]), f"value {float(v[i])!r} is not finite; not writing")
+    text_cols = [list(map(repr, v.tolist())) for _, v in cols]
+    body = "\n".join(",".join(r) for r in zip(*text_cols, strict=True))
+    text = ",".join(n for n, _ in cols) + "\n" + body + ("\n" if body else "")
+    directory = p.parent if str(p.parent) else Path(".")
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{p.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, p)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    with contextlib.suppress(OSError):  # make the rename itself durable
+        dfd = os.open(directory, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)

@@ -1,0 +1,315 @@
+"""Phase II: learners replay a demonstration, acting on simulated joints (paper §II, §III).
+
+The replay runs at the learning tick (40 ms by default). Each learner's joint is simulated: the
+held velocity is integrated over the tick, clamped to the joint's velocity bound and position
+limits, starting at the demonstration's first target. The rest of each learner's state comes
+from the recording: `<emg_diff, elbow, elbow_vel, theta_j>`, normalised to [0, 1] by
+`StateSpace`. Reward `r_j = -|target_j - theta_j|` after the tick.
+
+Action hold: a new action `a ~ N(mu, sigma^2)` is drawn on its own clock every
+`action_hold_s` (75 ms), from the policy at the most recent tick's state, and persists until
+the next draw; a tick that contains a draw integrates both actions piecewise. The tick's update
+uses the most recent draw together with the mean and sigma it was drawn from, so the actor's
+steps `(a - mu)` and `((a - mu)^2 - sigma^2)` have exactly zero mean under the policy, as in
+Algorithm 1 with one action per step. (Pairing a held action with the mean of a later state, or
+averaging two draws, biases the sigma step and can collapse exploration prematurely.)
+
+The demonstration is replayed in cycles; the joint keeps its position across the wrap from the
+last row to the first (the learner sees a jump in the elbow state, as on a real restart).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numba as nb
+import numpy as np
+
+from policy.acrl import AcrlParams, LearnerBank, learn_one, policy_one
+from policy.demonstration import Demonstration
+from policy.reactive import reactive_velocity
+from policy.tiles import TileCoder, encode_into, finish_into, prefix_hash_many
+
+
+@dataclass(frozen=True)
+class StateSpace:
+    """Ranges that map the learner's raw state to [0, 1] for the tile coder."""
+
+    elbow: tuple[float, float]
+    elbow_velocity: float
+    joints: Mapping[str, tuple[float, float]]
+    emg: tuple[float, float] = (-1.0, 1.0)
+
+    def fixed_inputs(self, emg_diff: np.ndarray, elbow: np.ndarray,
+                     elbow_vel: np.ndarray) -> np.ndarray:
+        """(T, 3) normalised <emg_diff, elbow, elbow_vel>, clipped to [0, 1]."""
+        out = np.empty((len(emg_diff), 3))
+        out[:, 0] = (np.asarray(emg_diff) - self.emg[0]) / (self.emg[1] - self.emg[0])
+        out[:, 1] = (np.asarray(elbow) - self.elbow[0]) / (self.elbow[1] - self.elbow[0])
+        out[:, 2] = (np.asarray(elbow_vel) + self.elbow_velocity) / (2 * self.elbow_velocity)
+        np.clip(np.nan_to_num(out, nan=0.5), 0.0, 1.0, out=out)
+        return out
+
+    def describe(self) -> dict[str, Any]:
+        return {"emg": list(self.emg), "elbow": list(self.elbow),
+                "elbow_velocity": [-self.elbow_velocity, self.elbow_velocity],
+                "joints": {k: list(v) for k, v in self.joints.items()}}
+
+
+@dataclass
+class ReplayState:
+    """Where a replay stands between chunks: per learner joint angle, held action, features."""
+
+    row: int
+    hold_left: float
+    pos: np.ndarray
+    action: np.ndarray
+    action_mu: np.ndarray
+    action_sigma: np.ndarray
+    features: np.ndarray
+    mu: np.ndarray
+    sigma: np.ndarray
+
+
+@nb.njit(cache=True)
+def _replay(fixed: np.ndarray, prefix: np.ndarray, targets: np.ndarray, lo: np.ndarray,
+            hi: np.ndarray, bound: np.ndarray, dt: float, hold: float, n_ticks: int,
+            st_row: np.ndarray, st_hold: np.ndarray, pos: np.ndarray, action: np.ndarray,
+            act_mu: np.ndarray, act_sigma: np.ndarray, feats: np.ndarray, mu: np.ndarray,
+            sigma: np.ndarray, noise: np.ndarray, learn: bool, greedy: bool,
+            offsets: np.ndarray, scale: np.ndarray, starts: np.ndarray, seed: np.uint64,
+            data: np.ndarray, scal: np.ndarray, live_idx: np.ndarray, live_n: np.ndarray,
+            live_flag: np.ndarray, hp: np.ndarray, out_err: np.ndarray,
+            out_pos: np.ndarray) -> None:
+    n_rows = fixed.shape[0]
+    n_l = pos.shape[0]
+    row = st_row[0]
+    hold_left = st_hold[0]
+    x_last = np.empty(1)
+    x_new = np.empty(feats.shape[1], dtype=np.int64)
+    for i in range(n_ticks):
+        # Does a new action get drawn inside this tick?
+        draw = hold_left < dt - 1e-9
+        seg1 = hold_left if draw else dt
+        nxt = row + 1
+        if nxt == n_rows:
+            nxt = 0
+        for k in range(n_l):
+            a_old = action[k]
+            p = pos[k]
+            va = min(max(a_old, -bound[k]), bound[k])
+            p = min(max(p + va * seg1, lo[k]), hi[k])
+            if draw:
+                a_new = mu[k] if greedy else mu[k] + sigma[k] * noise[i, k]
+                action[k] = a_new
+                act_mu[k] = mu[k]
+                act_sigma[k] = sigma[k]
+                vb = min(max(a_new, -bound[k]), bound[k])
+                p = min(max(p + vb * (dt - seg1), lo[k]), hi[k])
+            pos[k] = p
+            err = abs(targets[nxt, k] - p)
+            out_err[i, k] = err
+            out_pos[i, k] = p
+            # The recorded inputs' share of the hash was computed once per row (`prefix`).
+            x_last[0] = (p - lo[k]) / (hi[k] - lo[k])
+            finish_into(prefix[nxt], x_last, 3, offsets, scale, starts, x_new)
+            if learn:
+                learn_one(k, feats[k], x_new, -err, action[k], act_mu[k], act_sigma[k], data, scal,
+                          live_idx, live_n, live_flag, hp)
+            for q in range(x_new.shape[0]):
+                feats[k, q] = x_new[q]
+            mu[k], sigma[k] = policy_one(data, scal, k, x_new, hp)
+        hold_left = hold - (dt - seg1) if draw else hold_left - dt
+        row = nxt
+    st_row[0] = row
+    st_hold[0] = hold_left
+
+
+@dataclass
+class ReplayResult:
+    errors: np.ndarray      # (ticks, L) |target - theta| after each tick, rad
+    positions: np.ndarray   # (ticks, L) simulated joint angle after each tick, rad
+
+
+@dataclass
+class Replay:
+    """A bank of learners replaying one demonstration: training, or evaluation with frozen weights.
+
+    Learners are laid out joint-major per run: learner `r * J + j` is run r's learner for joint j.
+    """
+
+    demo: Demonstration
+    joints: Sequence[str]
+    space: StateSpace
+    coder: TileCoder
+    params: AcrlParams
+    bank: LearnerBank
+    tick_s: float
+    hold_s: float
+    bounds: Mapping[str, float]
+    runs: int = 1
+    seed: int = 0
+    state: ReplayState = field(init=False)
+
+    def __post_init__(self) -> None:
+        missing = [j for j in self.joints if j not in self.demo.targets]
+        if missing:
+            raise ValueError(f"demonstration has no target for {', '.join(missing)}")
+        n_l = self.runs * len(self.joints)
+        if self.bank.n_learners != n_l:
+            raise ValueError(f"bank has {self.bank.n_learners} learners, expected {n_l}")
+        self._fixed = self.space.fixed_inputs(self.demo.emg_diff, self.demo.elbow,
+                                              self.demo.elbow_vel)
+        cols = [np.asarray(self.demo.targets[j], dtype=np.float64) for j in self.joints]
+        offsets, scale, _, seed = self.coder.tables
+        self._prefix = np.empty((len(self._fixed), self.coder.n_tilings), dtype=np.uint64)
+        prefix_hash_many(self._fixed, offsets, scale, seed, self._prefix)
+        self._targets = np.ascontiguousarray(np.tile(np.stack(cols, axis=1), (1, self.runs)))
+        lim = [self.space.joints[j] for j in self.joints] * self.runs
+        self._lo = np.array([a for a, _ in lim])
+        self._hi = np.array([b for _, b in lim])
+        self._bound = np.array([self.bounds[j] for j in self.joints] * self.runs)
+        self._rng = np.random.Generator(np.random.PCG64(self.seed))
+        self.reset()
+
+    @property
+    def n_learners(self) -> int:
+        return self.bank.n_learners
+
+    def reset(self, greedy: bool = False) -> None:
+        """Put every joint at the first target and draw the first action."""
+        n_l = self.n_learners
+        pos = np.clip(self._targets[0].copy(), self._lo, self._hi)
+        feats = np.empty((n_l, self.coder.n_active), dtype=np.int64)
+        offsets, scale, starts, seed = self.coder.tables
+        x = np.empty(4)
+        x[:3] = self._fixed[0]
+        for k in range(n_l):
+            x[3] = (pos[k] - self._lo[k]) / (self._hi[k] - self._lo[k])
+            encode_into(x, offsets, scale, starts, seed, feats[k])
+        mu, sigma = self.bank.policy(feats, self.params)
+        action = mu.copy() if greedy else mu + sigma * self._rng.standard_normal(n_l)
+        self.state = ReplayState(0, self.hold_s, pos, action, mu.copy(), sigma.copy(), feats,
+                                 mu, sigma)
+
+    def run(self, n_ticks: int, learn: bool = True, greedy: bool = False) -> ReplayResult:
+        s = self.state
+        b = self.bank
+        p = self.params
+        noise = (np.zeros((n_ticks, self.n_learners)) if greedy
+                 else self._rng.standard_normal((n_ticks, self.n_learners)))
+        err = np.empty((n_ticks, self.n_learners))
+        pos = np.empty((n_ticks, self.n_learners))
+        row = np.array([s.row], dtype=np.int64)
+        hold = np.array([s.hold_left])
+        offsets, scale, starts, seed = self.coder.tables
+        _replay(self._fixed, self._prefix, self._targets, self._lo, self._hi, self._bound,
+                self.tick_s,
+                self.hold_s, n_ticks, row, hold, s.pos, s.action, s.action_mu, s.action_sigma,
+                s.features, s.mu, s.sigma,
+                noise, learn, greedy, offsets, scale, starts, seed, b.data, b.scal, b.live_idx,
+                b.live_n, b.live_flag, p.vector(), err, pos)
+        s.row = int(row[0])
+        s.hold_left = float(hold[0])
+        return ReplayResult(err, pos)
+
+
+def window_stats(errors: np.ndarray, window_ticks: int) -> np.ndarray:
+    """Per window and column of (ticks, L) errors: (windows, L, 4) = mean, q1, median, q3.
+
+    A trailing partial window counts when it holds at least half a window.
+    """
+    n = errors.shape[0]
+    edges = list(range(0, n, window_ticks))
+    if len(edges) > 1 and n - edges[-1] < window_ticks // 2:
+        edges.pop()
+    edges.append(n)
+    out = np.empty((len(edges) - 1, errors.shape[1], 4))
+    for w in range(len(edges) - 1):
+        seg = errors[edges[w]:edges[w + 1]]
+        out[w, :, 0] = seg.mean(axis=0)
+        out[w, :, 1:] = np.percentile(seg, [25, 50, 75], axis=0).T
+    return out
+
+
+@dataclass
+class TrainingResult:
+    ticks: int
+    seconds: float               # of experience
+    wall_s: float
+    curve: np.ndarray            # (windows, L, 4): mean, q1, median, q3 of |error| per window
+    window_s: float
+    trajectory: ReplayResult | None = None   # first and last window of training, if kept
+
+    @property
+    def realtime_factor(self) -> float:
+        return self.seconds / self.wall_s if self.wall_s > 0 else math.inf
+
+
+def train(replay: Replay, minutes: float, window_s: float,
+          progress: Callable[[int, int], None] | None = None,
+          keep_trajectory: bool = False) -> TrainingResult:
+    """Learn for `minutes` of experience; the learning curve is mean |error| per window."""
+    import time
+
+    total = round(minutes * 60.0 / replay.tick_s)
+    window = max(1, round(window_s / replay.tick_s))
+    errors = np.empty((total, replay.n_learners))
+    positions = np.empty((total, replay.n_learners)) if keep_trajectory else None
+    done = 0
+    t0 = time.perf_counter()
+    while done < total:
+        n = min(window, total - done)
+        res = replay.run(n, learn=True)
+        errors[done:done + n] = res.errors
+        if positions is not None:
+            positions[done:done + n] = res.positions
+        done += n
+        if progress is not None:
+            progress(done, total)
+    wall = time.perf_counter() - t0
+    traj = ReplayResult(errors, positions) if positions is not None else None
+    return TrainingResult(total, total * replay.tick_s, wall, window_stats(errors, window),
+                          window_s, traj)
+
+
+def reactive_replay(demo: Demonstration, joints: Sequence[str],
+                    limits: Mapping[str, tuple[float, float]], bounds: Mapping[str, float],
+                    tick_s: float) -> ReplayResult:
+    """The teleoperation baseline: full knowledge of the target, as fast as the bound allows."""
+    n = len(demo.t)
+    tgt = np.stack([np.asarray(demo.targets[j], dtype=np.float64) for j in joints], axis=1)
+    lo = np.array([limits[j][0] for j in joints])
+    hi = np.array([limits[j][1] for j in joints])
+    bound = np.array([bounds[j] for j in joints])
+    pos = np.clip(tgt[0].copy(), lo, hi)
+    err = np.empty((n, len(joints)))
+    trace = np.empty((n, len(joints)))
+    for i in range(n):
+        nxt = (i + 1) % n
+        # The teleoperator sees the current target and commands for the coming tick.
+        vel = reactive_velocity(tgt[i], pos, bound, tick_s)
+        pos = np.clip(pos + vel * tick_s, lo, hi)
+        err[i] = np.abs(tgt[nxt] - pos)
+        trace[i] = pos
+    return ReplayResult(err, trace)
+
+
+def warm_up() -> None:
+    """Compile the kernels on a tiny problem so no control loop ever waits for the JIT."""
+    from policy.demonstration import Demonstration as Demo
+
+    t = np.arange(8) * 0.04
+    z = np.zeros(8)
+    demo = Demo(t=t, emg_diff=z, elbow=z + 3.0, elbow_vel=z, targets={"j": z + 3.0},
+                measured={}, source="warm-up")
+    coder = TileCoder(tilings=2, resolutions=(2,), memory=16)
+    space = StateSpace(elbow=(2.0, 4.0), elbow_velocity=2.0, joints={"j": (2.0, 4.0)})
+    bank = LearnerBank(1, coder.memory, coder.n_active)
+    rp = Replay(demo, ["j"], space, coder, AcrlParams.paper(coder.n_active), bank, 0.04, 0.075,
+                {"j": 2.0})
+    rp.run(4, learn=True)
+    rp.run(2, learn=False, greedy=True)
