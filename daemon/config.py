@@ -275,7 +275,7 @@ def toml_name(attr: str) -> str:
 def _type_name(tp: Any) -> str:
     origin = get_origin(tp)
     if origin is list:
-        return f"a list of {_type_name(get_args(tp)[0])}"
+        return f"a list of {_type_name(get_args(tp)[0]).split(' ', 1)[1]}s"
     return {bool: "a boolean", int: "an integer", float: "a number", str: "a string"}.get(
         tp, getattr(tp, "__name__", str(tp)))
 
@@ -386,13 +386,8 @@ def _validate(cfg: Config) -> None:
         raise ConfigError("emg.biceps: must name at least one sensor slot")
     if not e.triceps:
         raise ConfigError("emg.triceps: must name at least one sensor slot")
+    # Targets outside a (possibly narrowed) joint range are clamped to it by the target map.
     t = cfg.targets
-    lo, hi = cfg.joint_limits("hand")
-    for attr in ("hand_open_rad", "hand_closed_rad"):
-        v = getattr(t, attr)
-        if not lo <= v <= hi:
-            raise ConfigError(f"targets.{attr}: must be within the hand's limits "
-                              f"[{lo}, {hi}], got {v}")
     if t.hand_open_rad == t.hand_closed_rad:
         raise ConfigError("targets.hand_closed_rad: must differ from hand_open_rad")
     if cfg.training.window_s < d.tick_s:
@@ -474,3 +469,11 @@ def _toml_value(v: Any) -> str:
     if isinstance(v, list):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     return repr(v)
+
+
+def markdown_table() -> str:
+    """The README's configuration reference, generated so that it cannot drift."""
+    lines = ["| key | type | default | unit | meaning |", "|---|---|---|---|---|"]
+    for key, tp, default, unit, doc in schema_rows():
+        lines.append(f"| `{key}` | {tp} | `{default}` | {unit} | {doc} |")
+    return "\n".join(lines)

@@ -1,0 +1,142 @@
+"""The console script: contract subcommands, exit codes, clear errors and never a traceback."""
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from daemon.cli import main
+
+BIN = shutil.which("bento-lfd") or str(Path(sys.executable).with_name("bento-lfd"))
+
+
+def run(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([BIN, *args], capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    d = tmp_path_factory.mktemp("cli")
+    train_csv, test_csv, weights = d / "train.csv", d / "test.csv", d / "w.npz"
+    assert main(["simulate", "demonstration", "--out", str(train_csv), "--seconds", "60",
+                 "--seed", "1"]) == 0
+    assert main(["simulate", "demonstration", "--out", str(test_csv), "--seconds", "30",
+                 "--seed", "2"]) == 0
+    assert main(["train", str(train_csv), "--out", str(weights), "--minutes", "4",
+                 "--json"]) == 0
+    return {"dir": d, "train": train_csv, "test": test_csv, "weights": weights}
+
+
+def test_train_json_contract(files: dict, capsys: pytest.CaptureFixture) -> None:
+    out = files["dir"] / "w2.npz"
+    assert main(["train", str(files["train"]), "--out", str(out), "--minutes", "2",
+                 "--seed", "5", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert {"ticks", "seconds", "realtime_factor", "curve"} <= doc.keys()
+    assert doc["ticks"] == 3000 and doc["seconds"] == pytest.approx(120.0)
+    assert doc["realtime_factor"] > 0
+    assert set(doc["curve"][0]["mae"]) == {"wrist_flex", "wrist_rot", "hand"}
+    assert out.exists()
+
+
+def test_evaluate_json_contract_and_plot(files: dict, capsys: pytest.CaptureFixture) -> None:
+    png = files["dir"] / "traj.png"
+    capsys.readouterr()
+    assert main(["evaluate", str(files["test"]), "--weights", str(files["weights"]),
+                 "--json", "--plot", str(png)]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert set(doc) == {"wrist_flex", "wrist_rot", "hand"}
+    for v in doc.values():
+        assert set(v) == {"acrl_mae", "acrl_greedy_mae", "reactive_mae"}
+        assert all(np.isfinite(x) and x >= 0 for x in v.values())
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_console_script_train_has_no_progress_bar_when_piped(files: dict) -> None:
+    r = run("train", str(files["train"]), "--out", str(files["dir"] / "w3.npz"),
+            "--minutes", "1")
+    assert r.returncode == 0, r.stderr
+    assert "\r" not in r.stderr and "real time" in r.stdout
+
+
+@pytest.mark.parametrize("cmd", [["demo"], ["run"], ["probe"], ["status"], ["simulate", "arm"],
+                                 ["simulate", "emg"], ["simulate", "glove"], ["simulate", "all"],
+                                 ["calibrate", "emg"], ["calibrate", "glove"],
+                                 ["export", "rec", "--out", "x.csv"]])
+def test_unbuilt_subcommands_say_so(cmd: list[str], capsys: pytest.CaptureFixture) -> None:
+    assert main(cmd) == 2
+    assert "not built yet" in capsys.readouterr().err
+
+
+def test_usage_errors_exit_2(capsys: pytest.CaptureFixture) -> None:
+    assert main([]) == 2
+    assert main(["train"]) == 2
+    assert main(["frobnicate"]) == 2
+
+
+def _bad_csv(files: dict, name: str, edit) -> Path:  # type: ignore[no-untyped-def]
+    lines = files["train"].read_text().splitlines()
+    lines = edit(lines)
+    p = files["dir"] / name
+    p.write_text("\n".join(lines) + "\n")
+    return p
+
+
+def _cell(lines: list[str], row: int, col: str, value: str) -> list[str]:
+    header = lines[0].split(",")
+    cells = lines[row].split(",")
+    cells[header.index(col)] = value
+    lines[row] = ",".join(cells)
+    return lines
+
+
+@pytest.mark.parametrize("name, edit, expect", [
+    ("missing.csv", lambda ls: [",".join(c for c in ln.split(",")[:2] + ln.split(",")[3:])
+                               for ln in ls], "column 'elbow'"),
+    ("nan.csv", lambda ls: _cell(ls, 5, "emg_diff", "nan"), "line 6"),
+    ("time.csv", lambda ls: _cell(ls, 9, "t", "0.0"), "line 10"),
+    ("limit.csv", lambda ls: _cell(ls, 20, "target_hand", "9.0"), "target_hand"),
+])
+def test_bad_demonstration_is_a_clear_error(files: dict, name: str, edit, expect: str) -> None:
+    bad = _bad_csv(files, name, edit)
+    r = run("train", str(bad), "--out", str(files["dir"] / "never.npz"), "--minutes", "1")
+    assert r.returncode == 2
+    assert expect in r.stderr and name in r.stderr
+    assert "Traceback" not in r.stderr
+    assert not (files["dir"] / "never.npz").exists()
+
+
+def test_corrupt_weights_are_a_clear_error(files: dict) -> None:
+    data = bytearray(files["weights"].read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    bad = files["dir"] / "corrupt.npz"
+    bad.write_bytes(bytes(data))
+    r = run("evaluate", str(files["test"]), "--weights", str(bad))
+    assert r.returncode == 2 and "corrupt.npz" in r.stderr and "Traceback" not in r.stderr
+    trunc = files["dir"] / "trunc.npz"
+    trunc.write_bytes(files["weights"].read_bytes()[:1000])
+    r = run("evaluate", str(files["test"]), "--weights", str(trunc))
+    assert r.returncode == 2 and "trunc.npz" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_weights_for_another_tile_coder_are_refused(files: dict) -> None:
+    cfg = files["dir"] / "t32.toml"
+    cfg.write_text("[policy]\ntilings = 32\n")
+    r = run("evaluate", str(files["test"]), "--weights", str(files["weights"]), "--config",
+            str(cfg))
+    assert r.returncode == 2
+    assert "tiles.tilings" in r.stderr and "25" in r.stderr and "32" in r.stderr
+
+
+def test_bad_config_exits_2_naming_the_key(files: dict) -> None:
+    cfg = files["dir"] / "bad.toml"
+    cfg.write_text("[safety]\nmax_velocity = -1\n")
+    r = run("train", str(files["train"]), "--out", str(files["dir"] / "x.npz"), "--config",
+            str(cfg))
+    assert r.returncode == 2
+    assert "safety.max_velocity" in r.stderr and "bad.toml" in r.stderr
+    assert "Traceback" not in r.stderr

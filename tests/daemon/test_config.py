@@ -1,0 +1,125 @@
+"""Configuration: defaults, the shipped config.toml, and errors that name the key."""
+
+import dataclasses
+import math
+from pathlib import Path
+
+import pytest
+
+from daemon.config import Config, ConfigError, from_mapping, load, schema_rows, to_mapping
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_shipped_config_equals_embedded_defaults() -> None:
+    assert load(ROOT / "config.toml") == Config()
+
+
+def test_shipped_config_names_every_key() -> None:
+    text = (ROOT / "config.toml").read_text()
+    for key, *_ in schema_rows():
+        table, name = key.rsplit(".", 1)
+        assert f"[{table}]" in text, table
+        assert f"\n{name} = " in text, key
+
+
+def test_bento_joint_defaults_from_the_design() -> None:
+    c = Config()
+    want = {"shoulder": (1.577, 4.714), "elbow": (2.737, 3.942), "wrist_rot": (1.577, 4.714),
+            "wrist_flex": (1.212, 5.105), "hand": (2.958, 4.295)}
+    for name, (lo, hi) in want.items():
+        assert c.joint_limits(name) == (lo, hi)
+    assert [c.arm.joints.get(n).id for n in c.arm.joints.names()] == [1, 2, 3, 4, 5]
+    assert (c.daemon.tick_s, c.daemon.action_hold_s, c.safety.max_velocity) == (0.04, 0.075, 2.0)
+    assert c.policy.joints == ["wrist_flex", "wrist_rot", "hand"]
+    p = c.policy
+    assert (p.tilings, p.resolutions, p.memory, p.gamma, p.lambda_) == (25, [4, 8], 2048, 0.96, 0.7)
+    assert (p.alpha_v, p.alpha_mu, p.alpha_sigma_ratio, p.sigma_min) == (0.1, 0.02, 0.25, 0.01)
+
+
+def test_partial_file_keeps_other_defaults(tmp_path: Path) -> None:
+    f = tmp_path / "c.toml"
+    f.write_text("[safety]\nmax_velocity = 1.0\n[arm.joints.hand]\nmax_rad = 4.0\n")
+    c = load(f)
+    assert c.safety.max_velocity == 1.0
+    assert c.joint_limits("hand") == (2.958, 4.0)
+    assert c.joint_limits("elbow") == Config().joint_limits("elbow")
+    assert c.velocity_bound("hand") == 1.0
+
+
+@pytest.mark.parametrize("table, key", [
+    ({"daemon": {"tick": 0.04}}, "daemon.tick"),
+    ({"bogus": {}}, "bogus"),
+    ({"arm": {"joints": {"knee": {"id": 9}}}}, "arm.joints.knee"),
+    ({"arm": {"joints": {"hand": {"min": 3}}}}, "arm.joints.hand.min"),
+])
+def test_unknown_keys_are_named(table: dict, key: str) -> None:
+    with pytest.raises(ConfigError, match=rf"{key}: unknown key"):
+        from_mapping(table)
+
+
+@pytest.mark.parametrize("table, key", [
+    ({"daemon": {"tick_s": "fast"}}, "daemon.tick_s"),
+    ({"safety": {"max_velocity": True}}, "safety.max_velocity"),
+    ({"arm": {"baud": 1.5}}, "arm.baud"),
+    ({"policy": {"memory": 2048.0}}, "policy.memory"),
+    ({"policy": {"joints": "hand"}}, "policy.joints"),
+    ({"emg": {"biceps": [1, "two"]}}, r"emg.biceps\[1\]"),
+    ({"daemon": "x"}, "daemon"),
+])
+def test_wrong_types_are_named(table: dict, key: str) -> None:
+    with pytest.raises(ConfigError, match=rf"{key}: must be"):
+        from_mapping(table)
+
+
+@pytest.mark.parametrize("table, key", [
+    ({"daemon": {"tick_s": 0}}, "daemon.tick_s"),
+    ({"daemon": {"tick_s": -0.04}}, "daemon.tick_s"),
+    ({"safety": {"max_velocity": 0.0}}, "safety.max_velocity"),
+    ({"safety": {"max_velocity": math.inf}}, "safety.max_velocity"),
+    ({"arm": {"joints": {"elbow": {"min_rad": 3.9, "max_rad": 3.0}}}}, "arm.joints.elbow.min_rad"),
+    ({"arm": {"joints": {"elbow": {"min_rad": 3.0, "max_rad": 3.0}}}}, "arm.joints.elbow.min_rad"),
+    ({"arm": {"joints": {"hand": {"max_rad": 7.0}}}}, "arm.joints.hand.max_rad"),
+    ({"arm": {"joints": {"hand": {"id": 1}}}}, "arm.joints.shoulder.id"),
+    ({"arm": {"protocol": 3}}, "arm.protocol"),
+    ({"policy": {"resolutions": [4, 0]}}, "policy.resolutions"),
+    ({"policy": {"resolutions": []}}, "policy.resolutions"),
+    ({"policy": {"memory": 0}}, "policy.memory"),
+    ({"policy": {"memory": 40}}, "policy.memory"),
+    ({"policy": {"joints": ["elbow"]}}, "policy.joints"),
+    ({"policy": {"joints": ["knee"]}}, r"policy.joints\[0\]"),
+    ({"policy": {"gamma": 1.5}}, "policy.gamma"),
+    ({"daemon": {"action_hold_s": 0.01}}, "daemon.action_hold_s"),
+    ({"emg": {"tau": 0}}, "emg.tau"),
+    ({"emg": {"triceps": [1]}}, "emg.triceps"),
+    ({"emg": {"mvc": 0.0, "rest": 0.0}}, "emg.mvc"),
+    ({"targets": {"hand_closed_rad": 3.0}}, "targets.hand_closed_rad"),
+])
+def test_impossible_values_are_named(table: dict, key: str) -> None:
+    with pytest.raises(ConfigError, match=key):
+        from_mapping(table)
+
+
+def test_file_errors_name_the_file(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="not found"):
+        load(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[daemon\ntick_s = ")
+    with pytest.raises(ConfigError, match=r"bad.toml: not valid TOML"):
+        load(bad)
+    wrong = tmp_path / "wrong.toml"
+    wrong.write_text("[daemon]\ntick_s = 0\n")
+    with pytest.raises(ConfigError, match=r"wrong.toml: daemon.tick_s: must be > 0"):
+        load(wrong)
+
+
+def test_config_is_frozen() -> None:
+    c = Config()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        c.safety.max_velocity = 5.0  # type: ignore[misc]
+
+
+def test_to_mapping_round_trips() -> None:
+    c = from_mapping({"policy": {"lambda": 0.5}, "safety": {"max_velocity": 1.5}})
+    assert from_mapping(to_mapping(c)) == c
+    assert to_mapping(c)["policy"]["lambda"] == 0.5

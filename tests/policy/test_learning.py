@@ -1,0 +1,62 @@
+"""Learning as in the paper: 45 minutes of replayed experience on a 5-minute demonstration,
+tested on a different 2-minute demonstration (issue "Must show")."""
+
+import numpy as np
+import pytest
+
+from daemon.config import Config
+from daemon.learners import setup_from_config
+from daemon.synthetic import generate_demonstration
+from policy.evaluation import evaluate
+from policy.training import Replay, train
+
+
+@pytest.fixture(scope="module")
+def trained() -> tuple:
+    cfg = Config()
+    setup = setup_from_config(cfg)
+    demo = generate_demonstration(cfg, 300.0, seed=11)
+    held_out = generate_demonstration(cfg, 120.0, seed=12)
+    bank = setup.new_bank()
+    replay = Replay(demo, setup.joints, setup.space, setup.coder, setup.params, bank,
+                    setup.tick_s, setup.hold_s, setup.bounds, seed=3)
+    result = train(replay, 45.0, 120.0)
+    ev = evaluate(held_out, setup.joints, bank, setup.coder, setup.params, setup.space,
+                  setup.bounds, setup.tick_s, setup.hold_s)
+    return setup, result, ev
+
+
+def test_learning_curve_falls_steadily(trained: tuple) -> None:
+    setup, result, _ = trained
+    mean = result.curve[:, :, 0]          # (windows, joints)
+    assert mean.shape == (23, 3)           # 22.5 two-minute windows of 45 min
+    for k, joint in enumerate(setup.joints):
+        curve = mean[:, k]
+        assert curve[-1] < curve[0] / 5, joint
+        # Steady: every later window stays well below the first, and the second half of
+        # training is better than the first half.
+        assert curve[1:].max() < curve[0], joint
+        assert curve[len(curve) // 2:].mean() < curve[: len(curve) // 2].mean(), joint
+
+
+def test_greedy_error_on_held_out_demonstration(trained: tuple) -> None:
+    _, _, ev = trained
+    for joint, s in ev.summary().items():
+        assert s.acrl_greedy_mae < 0.1, (joint, s)
+        assert s.reactive_mae < 0.1, (joint, s)
+        assert np.isfinite(s.acrl_mae)
+
+
+def test_training_is_reproducible_with_a_seed() -> None:
+    cfg = Config()
+    setup = setup_from_config(cfg)
+    demo = generate_demonstration(cfg, 30.0, seed=1)
+    curves = []
+    for _ in range(2):
+        replay = Replay(demo, setup.joints, setup.space, setup.coder, setup.params,
+                        setup.new_bank(), setup.tick_s, setup.hold_s, setup.bounds, seed=42)
+        curves.append(train(replay, 3.0, 60.0).curve)
+    np.testing.assert_array_equal(curves[0], curves[1])
+    other = Replay(demo, setup.joints, setup.space, setup.coder, setup.params,
+                   setup.new_bank(), setup.tick_s, setup.hold_s, setup.bounds, seed=43)
+    assert not np.array_equal(train(other, 3.0, 60.0).curve, curves[0])
