@@ -160,6 +160,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         for j, e in ev.summary().items():
             print(f"{j:<12} {e.acrl_mae:>13.4f} {e.acrl_greedy_mae:>12.4f} "
                   f"{e.reactive_mae:>9.4f}")
+        print(f"\nper {ev.window_s / 60:g}-minute window, greedy policy: median [q1, q3] of "
+              "|error|, rad")
+        print(f"{'window':<8}" + "".join(f"{j:>24}" for j in ev.joints))
+        for w in range(ev.windows.shape[0]):
+            cells = "".join(f"{ev.windows[w, k, 1, 2]:>10.4f} [{ev.windows[w, k, 1, 1]:.3f}, "
+                            f"{ev.windows[w, k, 1, 3]:.3f}]" for k in range(len(ev.joints)))
+            print(f"{w + 1:<8}{cells}")
         if args.plot:
             print(f"trajectories plotted to {args.plot}")
     return EXIT_OK

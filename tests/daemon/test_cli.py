@@ -140,3 +140,30 @@ def test_bad_config_exits_2_naming_the_key(files: dict) -> None:
     assert r.returncode == 2
     assert "safety.max_velocity" in r.stderr and "bad.toml" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_progress_bar_on_a_terminal(files: dict) -> None:
+    import os
+    import pty
+    import select
+
+    pid, fd = pty.fork()
+    if pid == 0:  # child: stdout and stderr are the pty
+        os.execv(BIN, [BIN, "train", str(files["train"]), "--out",
+                       str(files["dir"] / "tty.npz"), "--minutes", "3"])
+    out = b""
+    while True:
+        ready, _, _ = select.select([fd], [], [], 120)
+        if not ready:
+            break
+        try:
+            chunk = os.read(fd, 4096)
+        except OSError:  # the child closed the pty
+            break
+        if not chunk:
+            break
+        out += chunk
+    _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == 0, out
+    text = out.decode(errors="replace")
+    assert "training [" in text and "100.0%" in text and "\r" in text
