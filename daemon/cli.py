@@ -195,6 +195,108 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------------------------
+# run / status / export
+
+def _devices(cfg: Config, seed: int) -> Any:
+    """The configured devices; "sim" gives in-process simulated devices."""
+    from daemon.runtime import Devices
+    from daemon.synthetic import person_for
+    from drivers.fake import fakes_from_config
+
+    real = {"arm": cfg.arm.driver, "emg": cfg.emg.driver, "glove": cfg.glove.driver}
+    unbuilt = [f"{k}.driver = {v!r}" for k, v in real.items() if v != "sim"]
+    if unbuilt:
+        raise UsageError(f"{', '.join(unbuilt)}: that device driver is not built yet in this "
+                         f"version of bento-lfd; use \"sim\"")
+    arm, emg, glove = fakes_from_config(cfg, person_for(cfg, seed))
+    return Devices(arm, emg, glove)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from daemon.controller import Mode
+    from daemon.runtime import Daemon, RunOptions, StartupError
+
+    cfg = _config(args)
+    _setup_logging(args.log_level or cfg.daemon.log_level)
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise UsageError(f"--duration must be > 0 seconds, got {args.duration}")
+    options = RunOptions(mode=Mode(args.mode), duration_s=args.duration,
+                         record_dir=Path(args.record) if args.record else None,
+                         weights=Path(args.weights) if args.weights else None,
+                         config_path=Path(args.config) if args.config else None)
+    devices = _devices(cfg, seed=0)
+    daemon = Daemon(cfg, devices, options)
+    try:
+        summary = _run_loop(cfg, daemon.run, asyncio)
+    except StartupError as exc:
+        raise UsageError(str(exc)) from None
+    if args.json:
+        _print_json(summary.as_dict())
+    else:
+        t = summary.as_dict()
+        lat = t["lateness_ms"]
+        print(f"{t['ticks']} ticks in mode {t['mode']}; lateness p50 {lat.get('p50')} ms, "
+              f"p99 {lat.get('p99')} ms, max {lat.get('max')} ms; overruns {t['overruns']}; "
+              f"faults {len(t['faults'])}")
+    return summary.exit_code
+
+
+def _run_loop(cfg: Config, main: Callable[[], Any], asyncio: Any) -> Any:
+    """Run on uvloop when configured and installed, else on the standard loop."""
+    factory = None
+    if cfg.daemon.event_loop == "uvloop":
+        try:
+            import uvloop
+
+            factory = uvloop.new_event_loop
+        except ImportError:
+            log.warning("daemon.event_loop = \"uvloop\" but uvloop is not installed; "
+                        "using the standard event loop")
+    with asyncio.Runner(loop_factory=factory) as runner:
+        return runner.run(main())
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from daemon.runtime import state_dir
+    from daemon.status import StatusUnavailable, format_status, query, resolve_socket_path
+
+    cfg = _config(args)
+    path = resolve_socket_path(cfg.daemon.status_socket, state_dir(cfg))
+    request: dict[str, Any] = {"cmd": "status"}
+    if args.mode:
+        request = {"cmd": "mode", "mode": args.mode}
+    elif args.clear_faults:
+        request = {"cmd": "clear_faults"}
+    try:
+        reply = asyncio.run(query(path, request))
+    except StatusUnavailable as exc:
+        print(f"bento-lfd status: {exc}", file=sys.stderr)
+        return EXIT_RUNTIME
+    if args.json or request["cmd"] != "status":
+        _print_json(reply)
+    else:
+        print(format_status(reply))
+    return EXIT_OK if reply.get("ok", True) else EXIT_RUNTIME
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from daemon.export import export_csv
+    from daemon.recorder import RecordingError
+
+    cfg = _config(args)
+    try:
+        report = export_csv(args.recording, args.out, list(cfg.policy.joints))
+    except RecordingError as exc:
+        raise UsageError(str(exc)) from None
+    print(f"wrote {args.out}" + (f" ({report})" if report else ""))
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------------------
 # not built yet
 
 def _not_built(what: str) -> int:
@@ -238,7 +340,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--record", metavar="DIR")
     s.add_argument("--weights", metavar="F")
     s.add_argument("--json", action="store_true")
-    s.set_defaults(func=_stub("run"))
+    s.set_defaults(func=cmd_run)
 
     s = sub.add_parser("train", help="Phase II: learn from a demonstration")
     s.add_argument("demo", metavar="DEMO", help="demonstration CSV")
@@ -261,7 +363,8 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("export", help="tick-rate demonstration table of a recording")
     s.add_argument("recording", metavar="RECORDING")
     s.add_argument("--out", metavar="FILE.csv", required=True)
-    s.set_defaults(func=_stub("export"))
+    cfg_arg(s)
+    s.set_defaults(func=cmd_export)
 
     s = sub.add_parser("probe", help="report what the configured devices answer")
     cfg_arg(s)
@@ -283,7 +386,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("status", help="ask the running daemon")
     s.add_argument("--json", action="store_true")
-    s.set_defaults(func=_stub("status"))
+    cfg_arg(s)
+    g = s.add_mutually_exclusive_group()
+    g.add_argument("--mode", choices=["record", "learn", "deploy"],
+                   help="switch the running daemon's mode (stop, switch, resume)")
+    g.add_argument("--clear-faults", action="store_true",
+                   help="clear latched faults whose condition has gone")
+    s.set_defaults(func=cmd_status)
     return p
 
 

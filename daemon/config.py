@@ -90,7 +90,9 @@ class DaemonConfig:
     lock_memory: bool = opt(False, "mlockall() the process so it never pages during control")
     state_dir: str = opt("", "directory for recordings, weights and the status socket; "
                          "empty: $STATE_DIRECTORY, else ./bento-lfd-state")
-    status_socket: str = opt("status.sock", "status socket path (relative to state_dir)")
+    status_socket: str = opt("status.sock", "status socket; a relative name lives in "
+                             "$RUNTIME_DIRECTORY, else /run/bento-lfd if it exists, else "
+                             "state_dir")
     log_level: str = opt("info", "logging threshold", "",
                          _one_of("debug", "info", "warning", "error"))
 
@@ -102,6 +104,9 @@ class SafetyConfig:
     emg_stale_s: float = opt(0.100, "EMG older than this stops the elbow", "s", _positive)
     arm_stale_s: float = opt(0.100, "arm feedback older than this stops every joint", "s",
                              _positive)
+    target_stale_s: float = opt(0.250, "glove/IMU targets older than this count as unknown "
+                                "(no teleoperation toward them, no learning from them)", "s",
+                                _positive)
     on_stop: str = opt("hold", "after a stop at shutdown: hold position with torque or "
                        "switch torque off", "", _one_of("hold", "torque_off"))
 
@@ -234,6 +239,8 @@ class PolicyConfig:
     trace_cutoff: float = opt(1e-8, "traces below this become exactly zero (no subnormals)",
                               "", _non_negative)
     weights: str = opt("", "learned weights for deploy; empty: <state_dir>/weights.npz")
+    deploy_learning: bool = opt(False, "in deploy, sample actions and keep learning wherever "
+                                "glove/IMU targets arrive; off: the policies' mean actions")
 
 
 @dataclass(frozen=True)
@@ -477,3 +484,34 @@ def markdown_table() -> str:
     for key, tp, default, unit, doc in schema_rows():
         lines.append(f"| `{key}` | {tp} | `{default}` | {unit} | {doc} |")
     return "\n".join(lines)
+
+
+def render_toml() -> str:
+    """`config.toml` as shipped: every key at its default, with its meaning and unit."""
+    lines = ["# bento-lfd configuration: the embedded default (simulated devices).",
+             "# Every key with its unit and meaning is listed in README.md (Configuration).",
+             "# A file passed with --config is laid over these defaults table by table.", ""]
+    current = None
+    for key, _tp, default, unit, doc in schema_rows():
+        table, name = key.rsplit(".", 1)
+        if table != current:
+            if current is not None:
+                lines.append("")
+            lines.append(f"[{table}]")
+            current = table
+        lines.append(f"{name} = {default}  # {doc}" + (f" [{unit}]" if unit else ""))
+    return "\n".join(lines) + "\n"
+
+
+def _write_docs(root: Path) -> None:
+    """Regenerate config.toml and the README's configuration table from the schema."""
+    (root / "config.toml").write_text(render_toml(), encoding="utf-8")
+    readme = root / "README.md"
+    text = readme.read_text(encoding="utf-8")
+    start, end = "<!-- config-table:start -->", "<!-- config-table:end -->"
+    i, j = text.index(start) + len(start), text.index(end)
+    readme.write_text(text[:i] + "\n" + markdown_table() + "\n" + text[j:], encoding="utf-8")
+
+
+if __name__ == "__main__":  # python -m daemon.config  (from the repository root)
+    _write_docs(Path.cwd())

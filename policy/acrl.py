@@ -156,10 +156,14 @@ class LearnerBank:
 
     def update(self, x_old: np.ndarray, x_new: np.ndarray, reward: np.ndarray,
                action: np.ndarray, mu: np.ndarray, sigma: np.ndarray,
-               params: AcrlParams) -> np.ndarray:
-        """One Algorithm 1 step for every learner; returns the TD errors (L,)."""
-        delta = np.empty(self.n_learners)
-        learn_all(x_old, x_new, np.asarray(reward, dtype=np.float64),
+               params: AcrlParams, mask: np.ndarray | None = None) -> np.ndarray:
+        """One Algorithm 1 step for every learner (or those in `mask`); returns the TD errors
+        (L,), NaN for learners left out."""
+        delta = np.full(self.n_learners, np.nan)
+        if mask is None:
+            mask = np.ones(self.n_learners, dtype=np.bool_)
+        learn_all(np.asarray(mask, dtype=np.bool_), x_old, x_new,
+                  np.asarray(reward, dtype=np.float64),
                   np.asarray(action, dtype=np.float64), np.asarray(mu, dtype=np.float64),
                   np.asarray(sigma, dtype=np.float64), self.data, self.scal, self.live_idx,
                   self.live_n, self.live_flag, params.vector(), delta)
@@ -291,10 +295,12 @@ def learn_one(k: int, x_old: np.ndarray, x_new: np.ndarray, reward: float, actio
 
 
 @nb.njit(cache=True)
-def learn_all(x_old: np.ndarray, x_new: np.ndarray, reward: np.ndarray, action: np.ndarray,
-              mu: np.ndarray, sigma: np.ndarray, data: np.ndarray, scal: np.ndarray,
-              live_idx: np.ndarray, live_n: np.ndarray, live_flag: np.ndarray,
-              hp: np.ndarray, delta: np.ndarray) -> None:
+def learn_all(mask: np.ndarray, x_old: np.ndarray, x_new: np.ndarray, reward: np.ndarray,
+              action: np.ndarray, mu: np.ndarray, sigma: np.ndarray, data: np.ndarray,
+              scal: np.ndarray, live_idx: np.ndarray, live_n: np.ndarray,
+              live_flag: np.ndarray, hp: np.ndarray, delta: np.ndarray) -> None:
     for k in range(x_old.shape[0]):
+        if not mask[k]:
+            continue
         delta[k] = learn_one(k, x_old[k], x_new[k], reward[k], action[k], mu[k], sigma[k],
                              data, scal, live_idx, live_n, live_flag, hp)

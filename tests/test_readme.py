@@ -15,7 +15,7 @@ def test_configuration_table_matches_the_schema() -> None:
                       re.S)
     assert block, "README lacks the generated configuration table"
     assert block.group(1) == markdown_table(), (
-        "README configuration table is stale: regenerate it from daemon.config.markdown_table()")
+        "README configuration table is stale: run `python -m daemon.config`")
 
 
 def test_readme_opens_with_the_two_setup_commands() -> None:

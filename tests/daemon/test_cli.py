@@ -63,10 +63,9 @@ def test_console_script_train_has_no_progress_bar_when_piped(files: dict) -> Non
     assert "\r" not in r.stderr and "real time" in r.stdout
 
 
-@pytest.mark.parametrize("cmd", [["demo"], ["run"], ["probe"], ["status"], ["simulate", "arm"],
+@pytest.mark.parametrize("cmd", [["demo"], ["probe"], ["simulate", "arm"],
                                  ["simulate", "emg"], ["simulate", "glove"], ["simulate", "all"],
-                                 ["calibrate", "emg"], ["calibrate", "glove"],
-                                 ["export", "rec", "--out", "x.csv"]])
+                                 ["calibrate", "emg"], ["calibrate", "glove"]])
 def test_unbuilt_subcommands_say_so(cmd: list[str], capsys: pytest.CaptureFixture) -> None:
     assert main(cmd) == 2
     assert "not built yet" in capsys.readouterr().err

@@ -123,3 +123,10 @@ def test_to_mapping_round_trips() -> None:
     c = from_mapping({"policy": {"lambda": 0.5}, "safety": {"max_velocity": 1.5}})
     assert from_mapping(to_mapping(c)) == c
     assert to_mapping(c)["policy"]["lambda"] == 0.5
+
+
+def test_shipped_config_is_rendered_from_the_schema() -> None:
+    from daemon.config import render_toml
+
+    assert (ROOT / "config.toml").read_text() == render_toml(), (
+        "config.toml is stale: run `python -m daemon.config` at the repository root")

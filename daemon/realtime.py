@@ -1,0 +1,137 @@
+"""Process-level real-time settings: SCHED_FIFO priority, locked memory, a frozen GC.
+
+None of these is required for correct control — the tick scheduler measures and reports
+lateness either way — so a request that the system does not permit is logged as one clear
+warning line (what was asked, why it failed, how to permit it) and the daemon continues.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import errno
+import gc
+import logging
+import os
+import platform
+import resource
+
+log = logging.getLogger(__name__)
+
+# <sys/mman.h>: 1 and 2 on x86, ARM and most Linux architectures; PowerPC, SPARC and Alpha
+# use different values.
+_MCL_BY_MACHINE = {"ppc": (0x2000, 0x4000), "sparc": (0x2000, 0x4000), "alpha": (8192, 16384)}
+
+
+def _mcl_flags() -> int:
+    machine = platform.machine().lower()
+    for prefix, (current, future) in _MCL_BY_MACHINE.items():
+        if machine.startswith(prefix):
+            return current | future
+    return 1 | 2  # MCL_CURRENT | MCL_FUTURE
+
+
+def _mlockall(flags: int) -> int:
+    """Call libc mlockall(flags); 0 on success, else the errno (ENOSYS if unavailable)."""
+    name = ctypes.util.find_library("c") or "libc.so.6"
+    try:
+        libc = ctypes.CDLL(name, use_errno=True)
+        fn = libc.mlockall
+    except (OSError, AttributeError):
+        return errno.ENOSYS
+    fn.argtypes = [ctypes.c_int]
+    fn.restype = ctypes.c_int
+    if fn(flags) == 0:
+        return 0
+    return ctypes.get_errno() or errno.EPERM
+
+
+def _memlock_bounded() -> int | None:
+    """The soft RLIMIT_MEMLOCK in bytes when it binds this process, else None (unlimited
+    or CAP_IPC_LOCK, which ignores the limit)."""
+    soft, _hard = resource.getrlimit(resource.RLIMIT_MEMLOCK)
+    if soft == resource.RLIM_INFINITY or _has_capability(14):  # 14 = CAP_IPC_LOCK
+        return None
+    return soft
+
+
+def _has_capability(bit: int) -> bool:
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("CapEff:"):
+                    return bool(int(line.split()[1], 16) >> bit & 1)
+    except (OSError, ValueError, IndexError):
+        pass
+    return False
+
+
+def _set_fifo(priority: int) -> str | None:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except PermissionError:
+        return (f"realtime_priority = {priority}: SCHED_FIFO was not permitted; continuing "
+                f"with the normal scheduler (permit it with LimitRTPRIO={priority} in the "
+                f"systemd unit, an rtprio limit, or CAP_SYS_NICE)")
+    except (AttributeError, NotImplementedError, OSError) as exc:
+        return (f"realtime_priority = {priority}: SCHED_FIFO is not supported here ({exc}); "
+                f"continuing with the normal scheduler")
+    log.info("scheduling policy SCHED_FIFO, priority %d", priority)
+    return None
+
+
+def _lock_memory() -> str | None:
+    bound = _memlock_bounded()
+    if bound is not None:
+        # With MCL_FUTURE every later allocation past the limit would fail (MemoryError in
+        # the middle of control), which is worse than paging: do not lock at all.
+        return (f"lock_memory = true: mlockall was not permitted (RLIMIT_MEMLOCK is "
+                f"{bound} bytes, and locking future allocations under a finite limit would "
+                f"make them fail); continuing unlocked (permit it with "
+                f"LimitMEMLOCK=infinity in the systemd unit or CAP_IPC_LOCK)")
+    err = _mlockall(_mcl_flags())
+    if err == 0:
+        log.info("memory locked (mlockall MCL_CURRENT|MCL_FUTURE)")
+        return None
+    if err in (errno.EPERM, errno.ENOMEM, errno.EAGAIN):
+        return (f"lock_memory = true: mlockall was not permitted ({os.strerror(err)}); "
+                f"continuing unlocked (permit it with LimitMEMLOCK=infinity in the systemd "
+                f"unit or CAP_IPC_LOCK)")
+    return (f"lock_memory = true: mlockall is not supported here ({os.strerror(err)}); "
+            f"continuing unlocked")
+
+
+def apply_realtime(priority: int, lock_memory: bool) -> list[str]:
+    """Apply `[daemon] realtime_priority` and `lock_memory`; return the warnings.
+
+    priority 0 leaves the scheduler alone; 1..99 asks for SCHED_FIFO at that priority.
+    Each request that cannot be honoured logs exactly one warning and adds it to the
+    returned list; an empty list means everything asked for is in effect.
+    """
+    if isinstance(priority, bool) or not isinstance(priority, int) or not 0 <= priority <= 99:
+        raise ValueError(f"realtime priority must be an integer 0..99, got {priority!r}")
+    warnings: list[str] = []
+    for wanted, apply in ((priority != 0, lambda: _set_fifo(priority)),
+                          (bool(lock_memory), _lock_memory)):
+        if not wanted:
+            continue
+        problem = apply()
+        if problem is not None:
+            log.warning("%s", problem)
+            warnings.append(problem)
+    return warnings
+
+
+def freeze_gc() -> None:
+    """Collect once, then move every surviving object to the permanent generation.
+
+    Call it after start-up (config, drivers, learners and weights loaded), just before
+    control begins. Why: CPython's cyclic collector walks every tracked container of the
+    generations it collects, and a full collection over the many long-lived start-up
+    objects (modules, numpy, weights, tile tables) can take milliseconds — a pause landing
+    in the middle of a tick. Frozen objects are never examined again, so collections during
+    control only see what the ticks themselves allocate (which should be little).
+    """
+    gc.collect()
+    gc.freeze()
+    log.debug("gc frozen: %d objects in the permanent generation", gc.get_freeze_count())

@@ -1,0 +1,681 @@
+"""`bento-lfd run`: one asyncio process, structured with a TaskGroup.
+
+Tasks: EMG ingest, glove ingest, the arm's connection supervisor, the 40 ms learning tick
+(arm read -> controller -> safety gate -> arm command -> recording), the 75 ms action hold,
+the status server, the watchdog (systemd heartbeat, stall detection) and, with --duration, a
+timer. Device tasks never end the process: a failure latches a fault (motion stops) and the
+device is reconnected with backoff. A bug in the control path stops motion and ends the run
+with exit code 1, so that systemd restarts the service.
+
+Shutdown (SIGTERM, SIGINT, --duration, or a fatal error): command zero, hold or torque off as
+configured, flush the recording, save online-learned weights atomically, exit.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import datetime as dt
+import logging
+import math
+import os
+import signal
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from daemon import learners
+from daemon.clock import TickScheduler
+from daemon.config import Config, ConfigError, load, to_mapping
+from daemon.controller import Controller, Inputs, Mode
+from daemon.realtime import apply_realtime, freeze_gc
+from daemon.reload import reload_config
+from daemon.safety import FaultLatch, GateLimits, SafetyGate
+from daemon.status import StatusServer, StatusServerError, resolve_socket_path
+from daemon.synthetic import target_map
+from daemon.systemd import Notifier, WatchdogGate
+from drivers.base import ArmDriver, ArmReading, DeviceError, EmgDriver, GloveDriver
+from policy.emg import EmgNormalisation, EmgPipeline
+from policy.emg import warm_up as emg_warm_up
+from policy.training import warm_up as learner_warm_up
+from policy.weights import WeightsError
+
+log = logging.getLogger("bento_lfd.runtime")
+
+BACKOFF_S = (0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
+MODE_CODE = {Mode.RECORD: 0, Mode.LEARN: 1, Mode.DEPLOY: 2}
+
+
+class StartupError(Exception):
+    """The daemon cannot start as configured (exit 2): the message says why."""
+
+
+@dataclass
+class Devices:
+    arm: ArmDriver
+    emg: EmgDriver
+    glove: GloveDriver
+
+
+@dataclass
+class RunOptions:
+    mode: Mode = Mode.DEPLOY
+    duration_s: float | None = None
+    record_dir: Path | None = None
+    weights: Path | None = None
+    config_path: Path | None = None
+    seed: int = 0
+
+
+@dataclass
+class _DeviceHealth:
+    connected: bool = False
+    last_error: str = ""
+    reconnects: int = 0
+
+
+@dataclass
+class RunSummary:
+    exit_code: int
+    mode: str
+    ticks: dict[str, Any]
+    faults: list[dict[str, Any]]
+    max_abs_command: dict[str, float]
+    learning_updates: int
+    weights_saved: str | None
+    recording: str | None
+    duration_s: float
+    errors: list[str] = field(default_factory=list)
+
+    def as_dict(self) -> dict[str, Any]:
+        t = self.ticks
+        return {"exit_code": self.exit_code, "mode": self.mode, "duration_s": self.duration_s,
+                "ticks": t.get("ticks", 0),
+                "lateness_ms": t.get("lateness_ms", {}), "overruns": t.get("overruns", 0),
+                "skipped": t.get("skipped", 0), "early": t.get("early", 0),
+                "compute_ms": t.get("compute_ms", {}),
+                "faults": self.faults, "max_abs_command": self.max_abs_command,
+                "learning_updates": self.learning_updates,
+                "weights_saved": self.weights_saved, "recording": self.recording,
+                "errors": self.errors}
+
+
+def state_dir(cfg: Config) -> Path:
+    if cfg.daemon.state_dir:
+        return Path(cfg.daemon.state_dir)
+    env = os.environ.get("STATE_DIRECTORY")
+    if env:
+        return Path(env.split(":")[0])
+    return Path("bento-lfd-state")
+
+
+def _normalisation(cfg: Config, n_channels: int) -> EmgNormalisation:
+    if cfg.emg.calibration:
+        raise StartupError(f"emg.calibration: per-channel calibration files come with "
+                           f"`bento-lfd calibrate emg`, not built yet; remove the key to use "
+                           f"emg.rest/emg.mvc ({cfg.emg.calibration})")
+    return EmgNormalisation.uniform(n_channels, cfg.emg.rest, cfg.emg.mvc)
+
+
+class Daemon:
+    def __init__(self, cfg: Config, devices: Devices, options: RunOptions,
+                 clock: Callable[[], float] = time.monotonic,
+                 notifier: Notifier | None = None) -> None:
+        self.cfg = cfg
+        self.devices = devices
+        self.options = options
+        self.clock = clock
+        self.notifier = notifier or Notifier()
+        self.names = cfg.arm.joints.names()
+        self.setup = learners.setup_from_config(cfg)
+        self.latch = FaultLatch(clock)
+        self.gate = SafetyGate(GateLimits.from_config(cfg))
+        self.inputs = Inputs()
+        n_ch = devices.emg.n_channels
+        self.pipeline = EmgPipeline(n_ch, [s - 1 for s in cfg.emg.biceps],
+                                    [s - 1 for s in cfg.emg.triceps],
+                                    _normalisation(cfg, n_ch), cfg.emg.tau)
+        self.controller = Controller(cfg, self.setup, self.gate, target_map(cfg),
+                                     Mode.RECORD, None, options.seed)
+        self.tick_sched = TickScheduler(cfg.daemon.tick_s, name="tick", clock=clock)
+        self.hold_sched = TickScheduler(cfg.daemon.action_hold_s, name="hold", clock=clock)
+        self.watchdog = WatchdogGate(self.notifier, max_age_s=max(0.5, 5 * cfg.daemon.tick_s),
+                                     clock=clock)
+        self.health = {name: _DeviceHealth() for name in ("arm", "emg", "glove")}
+        self.warnings: dict[str, str] = {}
+        self.stop_event = asyncio.Event()
+        self.exit_code = 0
+        self.errors: list[str] = []
+        self.weights_path = (options.weights or (Path(cfg.policy.weights) if cfg.policy.weights
+                             else state_dir(cfg) / "weights.npz"))
+        self.recorder: Any = None
+        self.recording_dir: Path | None = None
+        self._streams: dict[str, Any] = {}
+        self._reading: ArmReading | None = None
+        self._positions = np.full(len(self.names), math.nan)
+        self._velocities = np.zeros(len(self.names))
+        self._last_out = np.zeros(len(self.names))
+        self._max_cmd = np.zeros(len(self.names))
+        self._pending_mode: tuple[Mode, asyncio.Future[dict[str, Any]]] | None = None
+        self._ready_sent = False
+        self._started = clock()
+        self._t0 = clock()
+        self._status_server: StatusServer | None = None
+        self._weights_saved: str | None = None
+
+    # -- start-up ----------------------------------------------------------------------------
+
+    def _load_bank_for(self, mode: Mode) -> None:
+        if mode is Mode.RECORD:
+            return
+        if self.weights_path.exists():
+            try:
+                bank, _ = learners.load(self.weights_path, self.setup)
+            except WeightsError as exc:
+                raise StartupError(str(exc)) from None
+            self.controller.set_mode(mode, bank)
+            log.info("learners loaded from %s", self.weights_path)
+        elif mode is Mode.LEARN:
+            self.controller.set_mode(mode, self.setup.new_bank())
+            log.info("learning from scratch (no weights at %s)", self.weights_path)
+        else:
+            raise StartupError(f"{self.weights_path}: no weights file for deploy mode "
+                               "(train one with `bento-lfd train` or give --weights)")
+
+    def _open_recording(self) -> None:
+        directory = self.options.record_dir
+        if directory is None and self.options.mode is Mode.RECORD:
+            stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
+            directory = state_dir(self.cfg) / "recordings" / stamp
+        if directory is None:
+            return
+        from daemon import version_info
+        from daemon.recorder import Recorder
+
+        manifest = {"config": to_mapping(self.cfg), "versions": version_info(),
+                    "started": dt.datetime.now(dt.UTC).isoformat(),
+                    "mode": str(self.options.mode),
+                    "devices": {k: type(v).__name__ for k, v in vars(self.devices).items()},
+                    "joints": list(self.names), "learned_joints": list(self.setup.joints),
+                    "clock": "t columns are monotonic seconds since the session started"}
+        try:
+            self.recorder = Recorder(directory, manifest)
+        except (OSError, ValueError) as exc:
+            raise StartupError(f"{directory}: cannot record there ({exc})") from None
+        self.recording_dir = Path(directory)
+        cols = [("t", "<f8"), ("index", "<i8"), ("lateness_s", "<f8"), ("mode", "<u1"),
+                ("faulted", "<u1"), ("arm_age_s", "<f8"), ("emg_age_s", "<f8"),
+                ("emg_diff", "<f8"), ("elbow", "<f8"), ("elbow_vel", "<f8")]
+        for j in self.names:
+            cols += [(f"pos_{j}", "<f8"), (f"vel_{j}", "<f8"), (f"cmd_in_{j}", "<f8"),
+                     (f"cmd_out_{j}", "<f8"), (f"gate_{j}", "<u2")]
+        for j in self.setup.joints:
+            cols += [(f"target_{j}", "<f8"), (f"action_{j}", "<f8"), (f"mu_{j}", "<f8"),
+                     (f"sigma_{j}", "<f8")]
+        self._tick_cols = [c for c, _ in cols]
+        self._tick_row = np.zeros(1, dtype=np.dtype(cols))
+        rec = self.recorder
+        self._streams["tick"] = rec.stream("tick", cols, rate_hint_hz=1 / self.cfg.daemon.tick_s)
+        n_ch = self.devices.emg.n_channels
+        self._streams["emg"] = rec.stream(
+            "emg", [("t", "<f8"), ("index", "<i8")]
+            + [(f"ch{k + 1}", "<f4") for k in range(n_ch)], rate_hint_hz=2000.0)
+        self._streams["imu"] = rec.stream("imu", [("t", "<f8"), ("roll", "<f8")],
+                                          rate_hint_hz=75.0)
+        self._streams["glove"] = rec.stream(
+            "glove", [("t", "<f8")] + [(f"s{k}", "<f4")
+                                       for k in range(self.devices.glove.n_sensors)],
+            rate_hint_hz=self.cfg.glove.rate_hz)
+        log.info("recording to %s", directory)
+
+    def _rel(self, t: float) -> float:
+        return t - self._t0
+
+    # -- device tasks ------------------------------------------------------------------------
+
+    async def _supervise(self, name: str, connect: Callable[[], Any],
+                         body: Callable[[], Any], close: Callable[[], Any],
+                         latch: bool) -> None:
+        """Run a device forever: connect, stream, and on failure fault + reconnect."""
+        attempt = 0
+        health = self.health[name]
+        while not self.stop_event.is_set():
+            try:
+                await connect()
+                health.connected = True
+                attempt = 0
+                await body()
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:
+                kind = getattr(exc, "kind", type(exc).__name__)
+                msg = str(exc) or type(exc).__name__
+                health.connected = False
+                health.last_error = msg
+                if latch:
+                    self.latch.raise_fault(name, str(kind), msg)
+                else:
+                    self.warnings[name] = msg
+                    log.warning("%s: %s (reconnecting)", name, msg)
+                self._event("device_error", device=name, kind=str(kind), message=msg)
+                with contextlib.suppress(Exception):
+                    await close()
+                delay = BACKOFF_S[min(attempt, len(BACKOFF_S) - 1)]
+                attempt += 1
+                health.reconnects += 1
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self.stop_event.wait(), delay)
+
+    async def _emg_body(self) -> None:
+        emg = self.devices.emg
+        first = True
+        while not self.stop_event.is_set():
+            block = await emg.read()
+            if first:
+                # Streaming again: the fault's condition has gone (it stays latched until
+                # an operator clears it).
+                for f in self.latch.faults:
+                    if f["source"] == "emg":
+                        self.latch.condition_cleared("emg", f["kind"])
+                first = False
+            diff = self.pipeline.process(block.emg)
+            inp = self.inputs
+            if diff.size:
+                inp.emg_diff = float(diff[-1])
+                inp.biceps, inp.triceps = self.pipeline.muscles
+                inp.emg_t = block.t
+            if block.roll is not None and math.isfinite(block.roll):
+                inp.roll = float(block.roll)
+                inp.roll_t = block.roll_t if block.roll_t is not None else block.t
+            if self.recorder is not None:
+                n = block.emg.shape[0]
+                t = self._rel(block.t) - (np.arange(n)[::-1] / block.rate_hz)
+                rows = {"t": t, "index": block.first_index + np.arange(n)}
+                for k in range(block.emg.shape[1]):
+                    rows[f"ch{k + 1}"] = block.emg[:, k]
+                self._streams["emg"].append(rows)
+                if block.roll is not None:
+                    self._streams["imu"].append({"t": np.array([self._rel(inp.roll_t)]),
+                                                 "roll": np.array([inp.roll])})
+
+    async def _glove_body(self) -> None:
+        glove = self.devices.glove
+        fingers = list(self.cfg.targets.finger_sensors)
+        pitch = self.controller.pitch_sensor
+        while not self.stop_event.is_set():
+            rec = await glove.read()
+            self.warnings.pop("glove", None)
+            a = rec.angles
+            self.inputs.pitch = float(a[pitch]) if a.size > pitch else math.nan
+            self.inputs.fingers = (float(np.mean(a[fingers])) if a.size > max(fingers)
+                                   else math.nan)
+            self.inputs.glove_t = rec.t
+            if self.recorder is not None:
+                row = {"t": np.array([self._rel(rec.t)])}
+                for k in range(a.size):
+                    row[f"s{k}"] = a[k:k + 1]
+                self._streams["glove"].append(row)
+
+    async def _arm_supervisor(self) -> None:
+        """Connects the arm (and reconnects after a failure); the tick does the I/O."""
+        attempt = 0
+        health = self.health["arm"]
+        arm = self.devices.arm
+        while not self.stop_event.is_set():
+            if not health.connected:
+                try:
+                    await arm.connect()
+                    await arm.torque(True)  # goal = present position first: no jump
+                    health.connected = True
+                    attempt = 0
+                    if any(f["source"] == "arm" and f["kind"] in ("disconnected", "timeout")
+                           for f in self.latch.faults):
+                        for kind in ("disconnected", "timeout"):
+                            self.latch.condition_cleared("arm", kind)
+                    log.info("arm connected")
+                except asyncio.CancelledError:
+                    raise
+                except Exception as exc:
+                    health.last_error = str(exc)
+                    self.latch.raise_fault("arm", str(getattr(exc, "kind", "error")),
+                                           str(exc))
+                    delay = BACKOFF_S[min(attempt, len(BACKOFF_S) - 1)]
+                    attempt += 1
+                    health.reconnects += 1
+                    with contextlib.suppress(TimeoutError):
+                        await asyncio.wait_for(self.stop_event.wait(), delay)
+                    continue
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.stop_event.wait(), 0.05)
+
+    def _arm_failed(self, exc: BaseException) -> None:
+        kind = "timeout" if isinstance(exc, TimeoutError) else getattr(exc, "kind", "error")
+        msg = str(exc) or "no reply from the arm"
+        self.health["arm"].connected = False
+        self.health["arm"].last_error = msg
+        self.latch.raise_fault("arm", str(kind), msg)
+        self._event("device_error", device="arm", kind=str(kind), message=msg)
+
+    # -- the tick ----------------------------------------------------------------------------
+
+    async def _tick_loop(self) -> None:
+        cfg = self.cfg
+        arm = self.devices.arm
+        io_timeout = 0.5 * cfg.daemon.tick_s
+        sched = self.tick_sched
+        sched.start()
+        nan = np.full(len(self.names), math.nan)
+        while not self.stop_event.is_set():
+            info = await sched.wait()
+            switched = False
+            if self._pending_mode is not None:
+                self._switch_mode()
+                switched = True
+            now = self.clock()
+            if self.health["arm"].connected:
+                try:
+                    reading = await asyncio.wait_for(arm.read(), io_timeout)
+                except (DeviceError, TimeoutError) as exc:
+                    self._arm_failed(exc)
+                else:
+                    self._take_reading(reading)
+            r = self._reading
+            arm_age = (now - r.t) if r is not None else math.inf
+            positions = r.positions if r is not None else nan
+            velocities = r.velocities if r is not None else self._velocities
+            # A mode switch's tick holds every joint: stop, switch, resume on the next tick.
+            out = self.controller.tick(now, positions, velocities, arm_age, self.inputs,
+                                       self.latch.faulted, hold=switched)
+            cmd = np.asarray(out.gate.out)
+            if self.health["arm"].connected:
+                try:
+                    await asyncio.wait_for(arm.command(cmd), io_timeout)
+                except (DeviceError, TimeoutError) as exc:
+                    self._arm_failed(exc)
+            self._last_out = cmd
+            np.maximum(self._max_cmd, np.abs(cmd), out=self._max_cmd)
+            if self.recorder is not None:
+                self._record_tick(info, now, positions, velocities, arm_age, out)
+            sched.done()
+            self.watchdog.beat(self.clock())
+            if not self._ready_sent and all(h.connected for h in self.health.values()):
+                self._ready_sent = True
+                self.notifier.ready(f"mode {self.controller.mode}")
+                log.info("ready: devices answer, first tick done (mode %s)",
+                         self.controller.mode)
+
+    def _take_reading(self, reading: ArmReading) -> None:
+        self._reading = reading
+        seen = set()
+        for f in reading.faults:
+            seen.add((f.source, f.kind))
+            if f.active:
+                self.latch.raise_fault(f.source, f.kind, f.message)
+            else:
+                self.latch.condition_cleared(f.source, f.kind)
+        # Device faults no longer reported are gone from the device.
+        for f in self.latch.faults:
+            if f["source"].startswith("arm.") and (f["source"], f["kind"]) not in seen:
+                self.latch.condition_cleared(f["source"], f["kind"])
+
+    def _record_tick(self, info: Any, now: float, positions: np.ndarray,
+                     velocities: np.ndarray, arm_age: float, out: Any) -> None:
+        row = self._tick_row
+        c = self.controller
+        row["t"] = self._rel(now)
+        row["index"] = info.index
+        row["lateness_s"] = info.lateness_s
+        row["mode"] = MODE_CODE[c.mode]
+        row["faulted"] = self.latch.faulted
+        row["arm_age_s"] = arm_age
+        row["emg_age_s"] = out.emg_age_s
+        row["emg_diff"] = self.inputs.emg_diff
+        row["elbow"] = positions[c.elbow]
+        row["elbow_vel"] = velocities[c.elbow]
+        for k, j in enumerate(self.names):
+            row[f"pos_{j}"] = positions[k]
+            row[f"vel_{j}"] = velocities[k]
+            row[f"cmd_in_{j}"] = out.commands_in[k]
+            row[f"cmd_out_{j}"] = out.gate.out[k]
+            row[f"gate_{j}"] = int(out.gate.reasons[k])
+        for k, j in enumerate(self.setup.joints):
+            row[f"target_{j}"] = out.targets[k]
+            row[f"action_{j}"] = out.actions[k]
+            row[f"mu_{j}"] = c.mu[k]
+            row[f"sigma_{j}"] = c.sigma[k]
+        self._streams["tick"].append(row.copy())
+
+    async def _hold_loop(self) -> None:
+        sched = self.hold_sched
+        sched.start()
+        while not self.stop_event.is_set():
+            await sched.wait()
+            self.controller.draw_actions()
+            sched.done()
+
+    # -- modes, faults, reload ---------------------------------------------------------------
+
+    async def request_mode(self, mode: Mode) -> dict[str, Any]:
+        """Stop, switch, resume: the switch happens at the next tick boundary."""
+        fut: asyncio.Future[dict[str, Any]] = asyncio.get_running_loop().create_future()
+        self._pending_mode = (mode, fut)
+        return await asyncio.wait_for(fut, 5.0)
+
+    def _switch_mode(self) -> None:
+        assert self._pending_mode is not None
+        mode, fut = self._pending_mode
+        self._pending_mode = None
+        old = self.controller.mode
+        try:
+            if mode is not Mode.RECORD and self.controller.bank is None:
+                self._load_bank_for(mode)
+            self.controller.set_mode(mode)
+        except (StartupError, ValueError) as exc:
+            if not fut.done():
+                fut.set_result({"ok": False, "error": str(exc), "mode": str(old)})
+            return
+        self.gate.reset()
+        self._event("mode", old=str(old), new=str(mode))
+        log.info("mode %s -> %s", old, mode)
+        self.notifier.status(f"mode {mode}")
+        if not fut.done():
+            fut.set_result({"ok": True, "mode": str(mode), "previous": str(old)})
+
+    async def _handle_mode(self, request: dict[str, Any]) -> dict[str, Any]:
+        try:
+            mode = Mode(request.get("mode"))
+        except ValueError:
+            return {"ok": False, "error": "mode must be one of record, learn, deploy"}
+        return await self.request_mode(mode)
+
+    async def _handle_clear(self, request: dict[str, Any]) -> dict[str, Any]:
+        cleared = self.latch.clear()
+        if not self.latch.faulted:
+            self.gate.reset()
+        self._event("faults_cleared", cleared=[f"{s} {k}" for s, k in cleared])
+        return {"cleared": [{"source": s, "kind": k} for s, k in cleared],
+                "faulted": self.latch.faulted}
+
+    def reload(self) -> None:
+        """SIGHUP: apply what can change safely now; refuse the rest, keep running."""
+        self.notifier.reloading()
+        try:
+            new = load(self.options.config_path)
+        except ConfigError as exc:
+            log.error("reload refused, configuration unchanged: %s", exc)
+            self.notifier.ready()
+            return
+        cfg, refused = reload_config(self.cfg, new)
+        for key, why in refused:
+            log.warning("reload: %s not applied (%s); the running value stays", key, why)
+        if cfg != self.cfg:
+            self.cfg = cfg
+            self.controller.cfg = cfg
+            self.gate.limits = GateLimits.from_config(cfg)
+            logging.getLogger("bento_lfd").setLevel(cfg.daemon.log_level.upper())
+            log.info("reload applied")
+            self._event("reload", refused=[k for k, _ in refused])
+        self.notifier.ready()
+
+    def _event(self, kind: str, **data: Any) -> None:
+        if self.recorder is not None:
+            self.recorder.event(kind, **data)
+
+    # -- status ------------------------------------------------------------------------------
+
+    def status(self) -> dict[str, Any]:
+        c = self.controller
+        joints = {}
+        for k, j in enumerate(self.names):
+            joints[j] = {"position": float(self._reading.positions[k]) if self._reading
+                         else None, "command": float(self._last_out[k]),
+                         "limit": list(self.cfg.joint_limits(j))}
+        now = self.clock()
+        return {
+            "mode": str(c.mode), "uptime_s": now - self._started, "pid": os.getpid(),
+            "joints": joints,
+            "emg": {"biceps": self.inputs.biceps, "triceps": self.inputs.triceps,
+                    "diff": self.inputs.emg_diff,
+                    "age_ms": (now - self.inputs.emg_t) * 1e3
+                    if math.isfinite(self.inputs.emg_t) else None},
+            "ticks": self.tick_sched.stats().as_dict(),
+            "faults": self.latch.faults, "faulted": self.latch.faulted,
+            "warnings": dict(self.warnings),
+            "devices": {k: {"connected": h.connected, "last_error": h.last_error,
+                            "reconnects": h.reconnects} for k, h in self.health.items()},
+            "learning": {"updates": c.updates, "weights": str(self.weights_path)},
+            "recording": ({"directory": str(self.recording_dir), **self.recorder.stats()}
+                          if self.recorder is not None else None),
+        }
+
+    async def _watchdog_loop(self) -> None:
+        last_status = -math.inf
+        stalled = False
+        while not self.stop_event.is_set():
+            now = self.clock()
+            self.watchdog.maybe_ping(now)
+            beat = self.watchdog.last_beat
+            if beat is not None and now - beat > 0.5 and not stalled:
+                stalled = True
+                log.error("control loop stalled for %.0f ms", (now - beat) * 1e3)
+            elif beat is not None and now - beat <= 0.5:
+                stalled = False
+            if now - last_status > 5.0:
+                last_status = now
+                s = self.tick_sched.stats().as_dict()
+                self.notifier.status(f"mode {self.controller.mode}, {s.get('ticks', 0)} ticks,"
+                                     f" faulted={self.latch.faulted}")
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.stop_event.wait(), 0.1)
+
+    # -- run ---------------------------------------------------------------------------------
+
+    def request_stop(self) -> None:
+        self.stop_event.set()
+
+    async def run(self) -> RunSummary:
+        t_start = self.clock()
+        loop = asyncio.get_running_loop()
+        emg_warm_up()
+        learner_warm_up()
+        self._load_bank_for(self.options.mode)
+        if self.options.mode is Mode.RECORD:
+            self.controller.set_mode(Mode.RECORD)
+        self._open_recording()
+        sock = resolve_socket_path(self.cfg.daemon.status_socket, state_dir(self.cfg))
+        sock.parent.mkdir(parents=True, exist_ok=True)
+        self.status_path = sock
+        self._status_server = StatusServer(sock, self.status,
+                                           {"mode": self._handle_mode,
+                                            "clear_faults": self._handle_clear})
+        for msg in apply_realtime(self.cfg.daemon.realtime_priority,
+                                  self.cfg.daemon.lock_memory):
+            self.errors.append(msg)
+        installed = []
+        for sig, handler in ((signal.SIGTERM, self.request_stop),
+                             (signal.SIGINT, self.request_stop), (signal.SIGHUP, self.reload)):
+            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+                loop.add_signal_handler(sig, handler)
+                installed.append(sig)
+        self._t0 = self.clock()
+        try:
+            await self._status_server.start()
+        except StatusServerError as exc:
+            raise StartupError(str(exc)) from None
+        try:
+            freeze_gc()
+            d = self.devices
+            async with asyncio.TaskGroup() as tg:
+                tick = tg.create_task(self._tick_loop(), name="tick")
+                others = [
+                    tg.create_task(self._supervise("emg", d.emg.connect, self._emg_body,
+                                                   d.emg.close, latch=True), name="emg"),
+                    tg.create_task(self._supervise("glove", d.glove.connect, self._glove_body,
+                                                   d.glove.close, latch=False), name="glove"),
+                    tg.create_task(self._arm_supervisor(), name="arm"),
+                    tg.create_task(self._hold_loop(), name="hold"),
+                    tg.create_task(self._watchdog_loop(), name="watchdog"),
+                ]
+                if self.options.duration_s is not None:
+                    others.append(tg.create_task(self._timer(self.options.duration_s)))
+                await tick
+                for t in others:
+                    t.cancel()
+        except* Exception as group:  # a bug in the control path: stop motion, exit 1
+            for exc in group.exceptions:
+                log.error("control loop failed: %s: %s", type(exc).__name__, exc,
+                          exc_info=exc if log.isEnabledFor(logging.DEBUG) else None)
+                self.errors.append(f"{type(exc).__name__}: {exc}")
+            self.exit_code = 1
+        finally:
+            self.stop_event.set()
+            await self._shutdown()
+            for sig in installed:
+                loop.remove_signal_handler(sig)
+        return RunSummary(self.exit_code, str(self.controller.mode),
+                          self.tick_sched.stats().as_dict(), self.latch.faults,
+                          {j: float(self._max_cmd[k]) for k, j in enumerate(self.names)},
+                          self.controller.updates, self._weights_saved,
+                          str(self.recording_dir) if self.recording_dir else None,
+                          self.clock() - t_start, self.errors)
+
+    async def _timer(self, seconds: float) -> None:
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(self.stop_event.wait(), seconds)
+        self.stop_event.set()
+
+    async def _shutdown(self) -> None:
+        """Stop motion first, then everything else; bounded so the whole takes < 1 s."""
+        self.notifier.stopping()
+        arm = self.devices.arm
+        if self.health["arm"].connected:
+            try:
+                await asyncio.wait_for(arm.hold(), 0.25)
+                if self.cfg.safety.on_stop == "torque_off":
+                    await asyncio.wait_for(arm.torque(False), 0.25)
+            except (DeviceError, TimeoutError) as exc:
+                log.error("could not stop the arm cleanly: %s", exc)
+        for dev in (self.devices.emg, self.devices.glove, arm):
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(dev.close(), 0.2)
+        if self.controller.updates > 0 and self.controller.bank is not None:
+            try:
+                training = {"online": True, "updates": self.controller.updates,
+                            "mode": str(self.controller.mode)}
+                await asyncio.to_thread(learners.save, self.weights_path, self.setup,
+                                        self.controller.bank, training)
+                self._weights_saved = str(self.weights_path)
+                log.info("online-learned weights saved to %s", self.weights_path)
+            except (OSError, ValueError) as exc:
+                log.error("%s: weights not saved: %s", self.weights_path, exc)
+                self.errors.append(f"weights not saved: {exc}")
+        if self.recorder is not None:
+            self._event("stop", exit_code=self.exit_code)
+            await asyncio.to_thread(self.recorder.close)
+        if self._status_server is not None:
+            await self._status_server.close()
+        self.notifier.close()

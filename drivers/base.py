@@ -1,0 +1,117 @@
+"""The small interfaces every device implements: real drivers, simulators' clients and fakes.
+
+Units are SI at this boundary (radians, rad/s, volts, seconds); each driver converts device
+units in one place. Times are `time.monotonic()` seconds of when the data was read (or, for
+EMG, of the last sample of a block). A driver reports failure by raising `DeviceError` (or a
+subclass); the daemon turns that into a fault, stops motion and reconnects with backoff.
+Drivers clamp commands again on their own side (velocity bound, joint limits): the daemon's
+safety gate is the first line, not the only one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+
+class DeviceError(Exception):
+    """A device failed (timeout, disconnection, malformed data, error reply)."""
+
+    def __init__(self, device: str, message: str, *, kind: str = "error") -> None:
+        super().__init__(f"{device}: {message}")
+        self.device = device
+        self.kind = kind
+
+
+@dataclass(frozen=True)
+class DeviceFault:
+    """A fault the device itself reports (servo error bits, overheating, overload, ...).
+
+    `source` names the part (e.g. "arm.wrist_flex"), `kind` is a short stable identifier
+    (e.g. "overheating"), `active` says whether the condition is still present now.
+    """
+
+    source: str
+    kind: str
+    message: str
+    active: bool = True
+
+
+@dataclass(frozen=True)
+class ArmReading:
+    t: float                       # monotonic time of the read [s]
+    positions: np.ndarray          # (N,) rad, in the driver's joint order
+    velocities: np.ndarray         # (N,) rad/s
+    faults: tuple[DeviceFault, ...] = ()
+    temperatures: np.ndarray | None = None   # (N,) degC where known
+    loads: np.ndarray | None = None          # (N,) fraction of maximum torque where known
+
+
+@dataclass(frozen=True)
+class EmgBlock:
+    t: float                       # monotonic time of the last sample [s]
+    rate_hz: float                 # sample rate
+    emg: np.ndarray                # (n, C) volts, one column per sensor slot (slot k -> column k-1)
+    first_index: int = 0           # running sample counter of the first row (gap detection)
+    roll: float | None = None      # training-wrist roll (rad, zero at neutral), if streamed
+    roll_t: float | None = None    # time of that roll estimate
+
+
+@dataclass(frozen=True)
+class GloveRecord:
+    t: float                       # monotonic time of the record [s]
+    angles: np.ndarray             # (N,) calibrated joint angles, rad, CyberGlove sensor order
+    raw: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.uint8))
+
+
+@runtime_checkable
+class ArmDriver(Protocol):
+    joints: tuple[str, ...]
+
+    async def connect(self) -> None: ...
+
+    async def close(self) -> None: ...
+
+    async def read(self) -> ArmReading:
+        """One bus transaction for all joints."""
+        ...
+
+    async def command(self, velocities: np.ndarray) -> None:
+        """Velocities (N,) rad/s in joint order, one transaction; 0 means hold position."""
+        ...
+
+    async def hold(self) -> None:
+        """Stop every joint where it is, torque on (never by writing a 'speed 0')."""
+        ...
+
+    async def torque(self, on: bool) -> None:
+        """Torque on without a jump (goal = present position first), or off."""
+        ...
+
+
+@runtime_checkable
+class EmgDriver(Protocol):
+    n_channels: int
+
+    async def connect(self) -> None: ...
+
+    async def close(self) -> None: ...
+
+    async def read(self) -> EmgBlock:
+        """The next block of whole samples (waits for it)."""
+        ...
+
+
+@runtime_checkable
+class GloveDriver(Protocol):
+    n_sensors: int
+
+    async def connect(self) -> None: ...
+
+    async def close(self) -> None: ...
+
+    async def read(self) -> GloveRecord:
+        """The next calibrated record (waits for it)."""
+        ...
