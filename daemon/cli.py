@@ -66,11 +66,19 @@ def _read_demo(path: str, cfg: Config) -> Any:
     from policy.demonstration import DemonstrationError, read_csv
 
     p = Path(path)
-    if p.is_dir():
-        raise UsageError(f"{p}: recording directories are read once the daemon writes them "
-                         f"(`bento-lfd export` will convert them); give a demonstration CSV")
     joints = list(cfg.policy.joints)
     limits = {j: cfg.joint_limits(j) for j in joints}
+    if p.is_dir():
+        from daemon.export import demonstration_from_recording
+        from daemon.recorder import RecordingError
+
+        try:
+            demo, report = demonstration_from_recording(p, joints, tick_s=cfg.daemon.tick_s,
+                                                        limits=limits)
+        except RecordingError as exc:
+            raise UsageError(str(exc)) from None
+        log.info("%s: %s", p, report)
+        return demo
     try:
         return read_csv(p, joints=joints, limits=limits, tick_s=cfg.daemon.tick_s)
     except DemonstrationError as exc:
@@ -289,7 +297,9 @@ def cmd_export(args: argparse.Namespace) -> int:
 
     cfg = _config(args)
     try:
-        report = export_csv(args.recording, args.out, list(cfg.policy.joints))
+        joints = list(cfg.policy.joints)
+        report = export_csv(args.recording, args.out, joints, tick_s=cfg.daemon.tick_s,
+                            limits={j: cfg.joint_limits(j) for j in joints})
     except RecordingError as exc:
         raise UsageError(str(exc)) from None
     print(f"wrote {args.out}" + (f" ({report})" if report else ""))

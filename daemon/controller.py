@@ -45,6 +45,9 @@ class Mode(enum.StrEnum):
     DEPLOY = "deploy"
 
 
+MODE_NAMES = ("record", "learn", "deploy")  # the recording's `mode` column holds the index
+
+
 @dataclass
 class Inputs:
     """Latest values from the device tasks, with the monotonic time each was measured."""
@@ -98,6 +101,11 @@ class Controller:
         self.mu = np.zeros(n_l)
         self.sigma = np.ones(n_l)
         self._x_prev: np.ndarray | None = None
+        self._x = np.empty((n_l, 4))  # the learners' normalised states (the coder clips)
+        sp = self.setup.space
+        self._ranges = ((sp.emg[0], sp.emg[1] - sp.emg[0]),
+                        (sp.elbow[0], sp.elbow[1] - sp.elbow[0]),
+                        (-sp.elbow_velocity, 2.0 * sp.elbow_velocity))
         self._have_action = False
         self.updates = 0
 
@@ -137,14 +145,10 @@ class Controller:
         stale = self.cfg.safety.target_stale_s
         glove_ok = now - inputs.glove_t <= stale
         roll_ok = now - inputs.roll_t <= stale
-        mapped, valid = self.targets_map.map_masked(
+        mapped = self.targets_map.map_one(
             inputs.pitch if glove_ok else math.nan, inputs.roll if roll_ok else math.nan,
             inputs.fingers if glove_ok else math.nan)
-        out = np.full(len(self.setup.joints), math.nan)
-        for k, j in enumerate(self.setup.joints):
-            if j in mapped and bool(valid[j]):
-                out[k] = float(mapped[j])
-        return out
+        return np.array([mapped.get(j, math.nan) for j in self.setup.joints])
 
     def tick(self, now: float, positions: np.ndarray, velocities: np.ndarray,
              arm_age_s: float, inputs: Inputs, faulted: bool, hold: bool = False) -> TickOutput:
@@ -190,14 +194,11 @@ class Controller:
             # No trustworthy state: nothing to learn from, and motion is stopped by the gate.
             self._x_prev = None
             return False
-        space = self.setup.space
-        fixed = space.fixed_inputs(np.array([inputs.emg_diff]),
-                                   np.array([positions[self.elbow]]),
-                                   np.array([velocities[self.elbow]]))[0]
         pos_l = positions[self.learned]
-        x = np.empty((len(self.setup.joints), 4))
-        x[:, :3] = fixed
-        x[:, 3] = np.clip((pos_l - self._lo) / (self._hi - self._lo), 0.0, 1.0)
+        x = self._x
+        x[:, 0], x[:, 1], x[:, 2] = self._fixed_inputs(inputs.emg_diff, positions[self.elbow],
+                                                       velocities[self.elbow])
+        x[:, 3] = (pos_l - self._lo) / (self._hi - self._lo)
         feats = self.setup.coder.encode(x)
         learned = False
         if self.learning and self._x_prev is not None and self._have_action:
@@ -214,6 +215,14 @@ class Controller:
         if not self._have_action:
             self.draw_actions()
         return learned
+
+    def _fixed_inputs(self, emg: float, elbow: float, elbow_vel: float) -> tuple[float, ...]:
+        """`StateSpace.fixed_inputs` for one state, in scalars (the per-tick path)."""
+        out = []
+        for v, (lo, span) in zip((emg, elbow, elbow_vel), self._ranges, strict=True):
+            u = (v - lo) / span
+            out.append(min(max(u, 0.0), 1.0) if math.isfinite(u) else 0.5)
+        return tuple(out)
 
     def draw_actions(self) -> None:
         """The action hold's clock: a new action per learner from the latest tick's policy."""

@@ -31,7 +31,7 @@ import numpy as np
 from daemon import learners
 from daemon.clock import TickScheduler
 from daemon.config import Config, ConfigError, load, to_mapping
-from daemon.controller import Controller, Inputs, Mode
+from daemon.controller import MODE_NAMES, Controller, Inputs, Mode
 from daemon.realtime import apply_realtime, freeze_gc
 from daemon.reload import reload_config
 from daemon.safety import FaultLatch, GateLimits, SafetyGate
@@ -47,7 +47,28 @@ from policy.weights import WeightsError
 log = logging.getLogger("bento_lfd.runtime")
 
 BACKOFF_S = (0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
-MODE_CODE = {Mode.RECORD: 0, Mode.LEARN: 1, Mode.DEPLOY: 2}
+MODE_CODE = {Mode(name): k for k, name in enumerate(MODE_NAMES)}
+
+
+class LatencyRing:
+    """Recent EMG-sample-to-command latencies, preallocated (no per-tick growth)."""
+
+    def __init__(self, size: int = 65536) -> None:
+        self._v = np.zeros(size)
+        self._n = 0
+
+    def add(self, seconds: float) -> None:
+        if math.isfinite(seconds):
+            self._v[self._n % self._v.size] = seconds
+            self._n += 1
+
+    def as_dict(self) -> dict[str, Any]:
+        v = self._v[: min(self._n, self._v.size)]
+        if not v.size:
+            return {"count": 0}
+        p50, p99 = np.percentile(v, [50, 99]) * 1e3
+        return {"count": self._n, "p50_ms": float(p50), "p99_ms": float(p99),
+                "max_ms": float(v.max() * 1e3)}
 
 
 class StartupError(Exception):
@@ -98,6 +119,8 @@ class RunSummary:
                 "lateness_ms": t.get("lateness_ms", {}), "overruns": t.get("overruns", 0),
                 "skipped": t.get("skipped", 0), "early": t.get("early", 0),
                 "compute_ms": t.get("compute_ms", {}),
+                "emg_to_command_ms": t.get("emg_to_command", {}),
+                "control_ms": t.get("control", {}),
                 "faults": self.faults, "max_abs_command": self.max_abs_command,
                 "learning_updates": self.learning_updates,
                 "weights_saved": self.weights_saved, "recording": self.recording,
@@ -142,6 +165,8 @@ class Daemon:
         self.controller = Controller(cfg, self.setup, self.gate, target_map(cfg),
                                      Mode.RECORD, None, options.seed)
         self.tick_sched = TickScheduler(cfg.daemon.tick_s, name="tick", clock=clock)
+        self.latency = LatencyRing()       # EMG sample -> servo command
+        self.control_time = LatencyRing()  # the controller's own compute per tick
         self.hold_sched = TickScheduler(cfg.daemon.action_hold_s, name="hold", clock=clock)
         self.watchdog = WatchdogGate(self.notifier, max_age_s=max(0.5, 5 * cfg.daemon.tick_s),
                                      clock=clock)
@@ -203,7 +228,7 @@ class Daemon:
                     "joints": list(self.names), "learned_joints": list(self.setup.joints),
                     "clock": "t columns are monotonic seconds since the session started"}
         try:
-            self.recorder = Recorder(directory, manifest)
+            self.recorder = Recorder(directory, manifest, t0=self._t0)
         except (OSError, ValueError) as exc:
             raise StartupError(f"{directory}: cannot record there ({exc})") from None
         self.recording_dir = Path(directory)
@@ -261,7 +286,7 @@ class Daemon:
                 else:
                     self.warnings[name] = msg
                     log.warning("%s: %s (reconnecting)", name, msg)
-                self._event("device_error", device=name, kind=str(kind), message=msg)
+                self._event("device_error", device=name, error=str(kind), message=msg)
                 with contextlib.suppress(Exception):
                     await close()
                 delay = BACKOFF_S[min(attempt, len(BACKOFF_S) - 1)]
@@ -358,7 +383,7 @@ class Daemon:
         self.health["arm"].connected = False
         self.health["arm"].last_error = msg
         self.latch.raise_fault("arm", str(kind), msg)
-        self._event("device_error", device="arm", kind=str(kind), message=msg)
+        self._event("device_error", device="arm", error=str(kind), message=msg)
 
     # -- the tick ----------------------------------------------------------------------------
 
@@ -375,7 +400,6 @@ class Daemon:
             if self._pending_mode is not None:
                 self._switch_mode()
                 switched = True
-            now = self.clock()
             if self.health["arm"].connected:
                 try:
                     reading = await asyncio.wait_for(arm.read(), io_timeout)
@@ -383,19 +407,25 @@ class Daemon:
                     self._arm_failed(exc)
                 else:
                     self._take_reading(reading)
+            now = self.clock()  # after the read, so that every age is >= 0
             r = self._reading
             arm_age = (now - r.t) if r is not None else math.inf
             positions = r.positions if r is not None else nan
             velocities = r.velocities if r is not None else self._velocities
             # A mode switch's tick holds every joint: stop, switch, resume on the next tick.
+            c0 = time.perf_counter()
             out = self.controller.tick(now, positions, velocities, arm_age, self.inputs,
                                        self.latch.faulted, hold=switched)
+            self.control_time.add(time.perf_counter() - c0)
             cmd = np.asarray(out.gate.out)
             if self.health["arm"].connected:
                 try:
                     await asyncio.wait_for(arm.command(cmd), io_timeout)
                 except (DeviceError, TimeoutError) as exc:
                     self._arm_failed(exc)
+                else:
+                    # EMG sample -> servo command: the newest sample this command used.
+                    self.latency.add(self.clock() - self.inputs.emg_t)
             self._last_out = cmd
             np.maximum(self._max_cmd, np.abs(cmd), out=self._max_cmd)
             if self.recorder is not None:
@@ -542,7 +572,8 @@ class Daemon:
                     "diff": self.inputs.emg_diff,
                     "age_ms": (now - self.inputs.emg_t) * 1e3
                     if math.isfinite(self.inputs.emg_t) else None},
-            "ticks": self.tick_sched.stats().as_dict(),
+            "ticks": {**self.tick_sched.stats().as_dict(),
+                      "emg_to_command": self.latency.as_dict()},
             "faults": self.latch.faults, "faulted": self.latch.faulted,
             "warnings": dict(self.warnings),
             "devices": {k: {"connected": h.connected, "last_error": h.last_error,
@@ -582,6 +613,7 @@ class Daemon:
         loop = asyncio.get_running_loop()
         emg_warm_up()
         learner_warm_up()
+        self._t0 = self.clock()  # the session clock: t columns and events count from here
         self._load_bank_for(self.options.mode)
         if self.options.mode is Mode.RECORD:
             self.controller.set_mode(Mode.RECORD)
@@ -601,7 +633,6 @@ class Daemon:
             with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
                 loop.add_signal_handler(sig, handler)
                 installed.append(sig)
-        self._t0 = self.clock()
         try:
             await self._status_server.start()
         except StatusServerError as exc:
@@ -636,8 +667,10 @@ class Daemon:
             await self._shutdown()
             for sig in installed:
                 loop.remove_signal_handler(sig)
-        return RunSummary(self.exit_code, str(self.controller.mode),
-                          self.tick_sched.stats().as_dict(), self.latch.faults,
+        ticks = self.tick_sched.stats().as_dict()
+        ticks["emg_to_command"] = self.latency.as_dict()
+        ticks["control"] = self.control_time.as_dict()
+        return RunSummary(self.exit_code, str(self.controller.mode), ticks, self.latch.faults,
                           {j: float(self._max_cmd[k]) for k, j in enumerate(self.names)},
                           self.controller.updates, self._weights_saved,
                           str(self.recording_dir) if self.recording_dir else None,

@@ -131,6 +131,23 @@ class TargetMap:
             valid[j] = ok.copy().reshape(shape)
         return targets, valid
 
+    def map_one(self, pitch: float, roll: float, finger_flexion: float) -> dict[str, float]:
+        """One sample's targets as floats, NaN where the input is not finite (the per-tick
+        path of the daemon, which treats NaN as "no target"); same formulas as `map_masked`."""
+        raw = {
+            "wrist_flex": self.wrist_flex_offset + self.wrist_flex_gain * pitch,
+            "wrist_rot": 2.0 * math.pi - (self.roll_offset + roll),
+            "hand": self.hand_open_rad + (self.hand_closed_rad - self.hand_open_rad)
+            * min(max(finger_flexion / self.finger_closed_rad, 0.0), 1.0),
+        }
+        if not math.isfinite(finger_flexion):
+            raw["hand"] = math.nan
+        out = {}
+        for j, v in raw.items():
+            lo, hi = self.limits[j]
+            out[j] = min(max(v, lo), hi) if math.isfinite(v) else math.nan
+        return out
+
     def map(
         self,
         pitch: np.ndarray | float,
