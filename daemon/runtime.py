@@ -431,7 +431,11 @@ class Daemon:
             if self.recorder is not None:
                 self._record_tick(info, now, positions, velocities, arm_age, out)
             sched.done()
-            self.watchdog.beat(self.clock())
+            # systemd's watchdog is fed from the control loop itself, so a hung loop is
+            # noticed and the service restarted.
+            beat = self.clock()
+            self.watchdog.beat(beat)
+            self.watchdog.maybe_ping(beat)
             if not self._ready_sent and all(h.connected for h in self.health.values()):
                 self._ready_sent = True
                 self.notifier.ready(f"mode {self.controller.mode}")
@@ -588,7 +592,6 @@ class Daemon:
         stalled = False
         while not self.stop_event.is_set():
             now = self.clock()
-            self.watchdog.maybe_ping(now)
             beat = self.watchdog.last_beat
             if beat is not None and now - beat > 0.5 and not stalled:
                 stalled = True

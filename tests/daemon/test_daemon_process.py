@@ -57,6 +57,7 @@ def start(tmp_path: Path, *args: str) -> tuple[subprocess.Popen, Notify, Path]:
     notify = Notify(tmp_path / "notify.sock")
     env = {k: v for k, v in os.environ.items() if k != "RUNTIME_DIRECTORY"}
     env["NOTIFY_SOCKET"] = str(notify.path)
+    env["WATCHDOG_USEC"] = "400000"  # WatchdogSec=0.4s: pings every 0.2 s
     proc = subprocess.Popen([BIN, "run", "--config", str(cfg), *args], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     return proc, notify, cfg
@@ -69,6 +70,7 @@ def test_sigterm_stops_cleanly_and_saves_learned_weights(tmp_path: Path) -> None
                               str(weights), "--json")
     try:
         notify.wait_for("READY=1")
+        notify.wait_for("WATCHDOG=1")  # fed from the control loop while it runs
         time.sleep(1.0)
         status = subprocess.run([BIN, "status", "--json", "--config", str(cfg)],
                                 capture_output=True, text=True, timeout=30)
