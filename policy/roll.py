@@ -40,6 +40,7 @@ __all__ = [
     "QuaternionRoll",
     "Unwrapper",
     "accelerometer_roll",
+    "estimator_for",
     "quat_conjugate",
     "quat_from_axis_angle",
     "quat_multiply",
@@ -314,3 +315,20 @@ class ComplementaryRoll:
     def reset(self) -> None:
         self._roll = None
         self._t = None
+
+
+def estimator_for(kind: str, *, axis: Sequence[float] = (1.0, 0.0, 0.0),
+                  neutral_quaternion: Sequence[float] = (1.0, 0.0, 0.0, 0.0),
+                  neutral_gravity: Sequence[float] = (0.0, 0.0, 1.0),
+                  time_constant_s: float = 0.5) -> QuaternionRoll | ComplementaryRoll:
+    """The estimator for what a sensor streams: ``"quaternion"`` → :class:`QuaternionRoll`,
+    ``"imu"`` (accelerometer and/or gyroscope) → :class:`ComplementaryRoll`.
+
+    ``axis`` is the forearm's long axis in the sensor frame; ``neutral_quaternion`` the
+    orientation at the neutral pose, ``neutral_gravity`` the accelerometer's direction there.
+    """
+    if kind == "quaternion":
+        return QuaternionRoll(axis, neutral_quaternion)
+    if kind == "imu":
+        return ComplementaryRoll(axis, neutral_gravity, time_constant_s=time_constant_s)
+    raise ValueError(f"kind must be 'quaternion' or 'imu', got {kind!r}")
