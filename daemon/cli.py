@@ -205,7 +205,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------------------------------------
 # run / status / export
 
-def _devices(cfg: Config, seed: int) -> Any:
+def _devices(cfg: Config, seed: int = 0) -> Any:
     """The configured devices; "sim" gives in-process simulated devices."""
     from daemon.runtime import Devices
     from daemon.synthetic import person_for
@@ -306,6 +306,32 @@ def cmd_export(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_demo(args: argparse.Namespace) -> int:
+    from daemon.demo import run_demo
+
+    cfg = _config(args)
+    for name in ("record_s", "deploy_s"):
+        v = getattr(args, name)
+        if not (math.isfinite(v) and v >= 5.0):
+            raise UsageError(f"--{name.replace('_', '-')} must be at least 5 seconds, got {v}")
+    minutes = cfg.training.minutes if args.minutes is None else args.minutes
+    if not (math.isfinite(minutes) and minutes > 0):
+        raise UsageError(f"--minutes must be > 0, got {minutes}")
+    logging.getLogger().setLevel((args.log_level or "warning").upper())
+    result = run_demo(cfg, Path(args.out), lambda c, seed: _devices(c, seed),
+                      record_s=args.record_s, deploy_s=args.deploy_s, minutes=minutes,
+                      seed=args.seed, progress=not args.json)
+    if args.json:
+        _print_json(result.as_json())
+    else:
+        print(f"{'joint':<12} {'deployed policy':>16} {'reactive baseline':>18}"
+              "   (mean |error|, rad)")
+        for j in result.joints:
+            print(f"{j:<12} {result.deployed_mae[j]:>16.4f} {result.reactive_mae[j]:>18.4f}")
+        print(f"report, plots, recordings and weights in {args.out}/")
+    return EXIT_OK
+
+
 # ---------------------------------------------------------------------------------------------
 # not built yet
 
@@ -341,7 +367,15 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("demo", help="all three phases on simulated hardware")
     s.add_argument("--out", metavar="DIR", default="bento-lfd-demo")
     s.add_argument("--json", action="store_true")
-    s.set_defaults(func=_stub("demo"))
+    cfg_arg(s)
+    s.add_argument("--record-s", type=float, default=120.0,
+                   help="seconds of demonstration to record in Phase I (default 120)")
+    s.add_argument("--deploy-s", type=float, default=60.0,
+                   help="seconds of deployment in Phase III (default 60)")
+    s.add_argument("--minutes", type=float, default=None,
+                   help="minutes of training experience (default: training.minutes, 45)")
+    s.add_argument("--seed", type=int, default=0)
+    s.set_defaults(func=cmd_demo)
 
     s = sub.add_parser("run", help="the daemon (what systemd runs)")
     cfg_arg(s)
