@@ -181,6 +181,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
+    if args.what == "arm":
+        from drivers.sim import servo_bus
+
+        cfg = _config(args)
+        argv = ["--protocol", str(cfg.arm.protocol), "--baud", str(cfg.arm.baud)]
+        if args.link:
+            argv += ["--link", args.link]
+        return servo_bus.main(argv)
     if args.what != "demonstration":
         return _not_built(f"simulate {args.what}")
     from daemon.synthetic import generate_demonstration
@@ -211,13 +219,28 @@ def _devices(cfg: Config, seed: int = 0) -> Any:
     from daemon.synthetic import person_for
     from drivers.fake import fakes_from_config
 
-    real = {"arm": cfg.arm.driver, "emg": cfg.emg.driver, "glove": cfg.glove.driver}
-    unbuilt = [f"{k}.driver = {v!r}" for k, v in real.items() if v != "sim"]
+    built = {"arm": ("sim", "dynamixel"), "emg": ("sim",), "glove": ("sim",)}
+    chosen = {"arm": cfg.arm.driver, "emg": cfg.emg.driver, "glove": cfg.glove.driver}
+    unbuilt = [f"{k}.driver = {v!r}" for k, v in chosen.items() if v not in built[k]]
     if unbuilt:
         raise UsageError(f"{', '.join(unbuilt)}: that device driver is not built yet in this "
-                         f"version of bento-lfd; use \"sim\"")
-    arm, emg, glove = fakes_from_config(cfg, person_for(cfg, seed))
+                         f"version of bento-lfd")
+    # The simulated person watches the robot's elbow only when the arm is simulated too.
+    arm, emg, glove = fakes_from_config(cfg, person_for(cfg, seed),
+                                        watch_elbow=cfg.arm.driver == "sim")
+    if cfg.arm.driver == "dynamixel":
+        arm = _bento_arm(cfg)
     return Devices(arm, emg, glove)
+
+
+def _bento_arm(cfg: Config) -> Any:
+    from drivers.bento import BentoArm
+
+    a = cfg.arm
+    return BentoArm.from_config(a, max_velocity=cfg.safety.max_velocity, retries=a.retries,
+                                margin_s=a.timeout_margin_s, watchdog_s=a.watchdog_s,
+                                temperature_warning_c=a.temperature_warning_c,
+                                temperature_error_c=a.temperature_error_c)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -332,6 +355,39 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_probe(args: argparse.Namespace) -> int:
+    import asyncio
+
+    cfg = _config(args)
+    report: dict[str, Any] = {}
+    if cfg.arm.driver == "dynamixel":
+        from drivers.bento import probe
+
+        a = cfg.arm
+        ids = [a.joints.get(n).id for n in a.joints.names()]
+        try:
+            servos = asyncio.run(probe(a.port, a.baud, a.protocol, ids))
+        except Exception as exc:
+            servos = [{"error": str(exc)}]
+        report["arm"] = {"driver": "dynamixel", "port": a.port, "baud": a.baud,
+                         "protocol": a.protocol, "servos": servos}
+    else:
+        report["arm"] = {"driver": cfg.arm.driver, "note": "simulated in process"}
+    for dev in ("emg", "glove"):
+        report[dev] = {"driver": getattr(cfg, dev).driver,
+                       "note": "simulated in process" if getattr(cfg, dev).driver == "sim"
+                       else "probe for this driver is not built yet"}
+    if args.json:
+        _print_json(report)
+        return EXIT_OK
+    for dev, info in report.items():
+        print(f"{dev}: driver {info['driver']}" + (f" ({info['note']})" if "note" in info
+                                                   else ""))
+        for s in info.get("servos", []):
+            print("  " + ", ".join(f"{k} {v}" for k, v in s.items()))
+    return EXIT_OK
+
+
 # ---------------------------------------------------------------------------------------------
 # not built yet
 
@@ -413,7 +469,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("probe", help="report what the configured devices answer")
     cfg_arg(s)
     s.add_argument("--json", action="store_true")
-    s.set_defaults(func=_stub("probe"))
+    s.set_defaults(func=cmd_probe)
 
     s = sub.add_parser("simulate", help="serve simulated devices, or write a demonstration")
     s.add_argument("what", choices=["arm", "emg", "glove", "all", "demonstration"])
@@ -421,6 +477,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", metavar="FILE.csv")
     s.add_argument("--seconds", type=float, default=300.0)
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--link", metavar="PATH", help="arm: also serve the pty under this path "
+                   "(a symlink that survives a simulated unplug)")
     s.set_defaults(func=cmd_simulate)
 
     s = sub.add_parser("calibrate", help="guided EMG or glove calibration")

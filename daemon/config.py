@@ -152,6 +152,16 @@ class ArmConfig:
     port: str = opt("/dev/ttyUSB0", "serial port of the USB2Dynamixel/U2D2")
     baud: int = opt(1_000_000, "bus baud rate", "bit/s", _positive)
     protocol: int = opt(1, "Dynamixel protocol version", "", _one_of(1, 2))
+    retries: int = opt(1, "retries of a bus transaction that got no (valid) reply", "",
+                       _non_negative)
+    timeout_margin_s: float = opt(0.002, "added to each reply timeout computed from the baud "
+                                  "rate, reply length and return delay", "s", _non_negative)
+    watchdog_s: float = opt(0.1, "Protocol 2.0 Bus Watchdog: servos stop by themselves when "
+                            "commands stop arriving for this long", "s", _positive)
+    temperature_warning_c: float = opt(65.0, "servo temperature shown as a warning", "degC",
+                                       _positive)
+    temperature_error_c: float = opt(80.0, "servo temperature that latches a fault and stops "
+                                     "motion", "degC", _positive)
     joints: JointsConfig = field(default_factory=JointsConfig,
                                  metadata={"doc": "per-joint tables", "unit": "", "check": None})
 
@@ -383,6 +393,9 @@ def _validate(cfg: Config) -> None:
     if m > p.memory:
         raise ConfigError(f"policy.memory: must be at least the active feature count "
                           f"{m}, got {p.memory}")
+    if cfg.arm.temperature_warning_c >= cfg.arm.temperature_error_c:
+        raise ConfigError(f"arm.temperature_warning_c: must be below temperature_error_c "
+                          f"({cfg.arm.temperature_error_c}), got {cfg.arm.temperature_warning_c}")
     e = cfg.emg
     if e.mvc <= e.rest:
         raise ConfigError(f"emg.mvc: must be > emg.rest ({e.rest}), got {e.mvc}")

@@ -446,6 +446,16 @@ class Daemon:
         self._reading = reading
         seen = set()
         for f in reading.faults:
+            if f.warning:  # shown and recorded; motion continues
+                key = f"{f.source} {f.kind}"
+                if f.active and key not in self.warnings:
+                    log.warning("%s: %s", f.source, f.message)
+                    self._event("warning", source=f.source, kind=f.kind, message=f.message)
+                if f.active:
+                    self.warnings[key] = f.message
+                else:
+                    self.warnings.pop(key, None)
+                continue
             seen.add((f.source, f.kind))
             if f.active:
                 self.latch.raise_fault(f.source, f.kind, f.message)

@@ -30,13 +30,15 @@ class DeviceFault:
     """A fault the device itself reports (servo error bits, overheating, overload, ...).
 
     `source` names the part (e.g. "arm.wrist_flex"), `kind` is a short stable identifier
-    (e.g. "overheating"), `active` says whether the condition is still present now.
+    (e.g. "overheating"), `active` says whether the condition is still present now. A
+    `warning` (e.g. a servo getting warm) is shown and recorded but does not stop motion.
     """
 
     source: str
     kind: str
     message: str
     active: bool = True
+    warning: bool = False
 
 
 @dataclass(frozen=True)
