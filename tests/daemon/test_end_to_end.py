@@ -59,3 +59,27 @@ async def test_record_mode_moves_the_simulated_bento_arm(tmp_path: Path, protoco
     for j in ("wrist_rot", "wrist_flex", "hand"):
         err = np.abs(t[f"target_{j}"][-20:] - t[f"pos_{j}"][-20:])
         assert np.nanmean(err) < 0.25, j
+
+
+@pytest.mark.parametrize("protocol", [1, 2])
+def test_probe_reports_every_servo(tmp_path: Path, protocol: int,
+                                   capsys: pytest.CaptureFixture) -> None:
+    import json
+
+    from daemon.cli import main
+
+    sim = ServoBusSimulator(protocol, return_delay_us=0)
+    port = sim.start()
+    try:
+        cfg = tmp_path / "c.toml"
+        cfg.write_text(f'[arm]\ndriver = "dynamixel"\nport = "{port}"\nprotocol = {protocol}\n')
+        assert main(["probe", "--json", "--config", str(cfg)]) == 0
+    finally:
+        sim.stop()
+    doc = json.loads(capsys.readouterr().out)
+    servos = doc["arm"]["servos"]
+    assert [s["id"] for s in servos] == [1, 2, 3, 4, 5]
+    for s in servos:
+        assert {"model", "firmware", "position_rad", "temperature_c", "voltage_v", "errors",
+                "return_delay_us"} <= set(s)
+        assert s["answered"] and s["errors"] == []
