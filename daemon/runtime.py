@@ -186,6 +186,7 @@ class Daemon:
         self._last_out = np.zeros(len(self.names))
         self._max_cmd = np.zeros(len(self.names))
         self._pending_mode: tuple[Mode, asyncio.Future[dict[str, Any]]] | None = None
+        self._arm_maintenance = False  # a servo reset owns the bus
         self._ready_sent = False
         self._started = clock()
         self._t0 = clock()
@@ -400,7 +401,8 @@ class Daemon:
             if self._pending_mode is not None:
                 self._switch_mode()
                 switched = True
-            if self.health["arm"].connected:
+            arm_io = self.health["arm"].connected and not self._arm_maintenance
+            if arm_io:
                 try:
                     reading = await asyncio.wait_for(arm.read(), io_timeout)
                 except (DeviceError, TimeoutError) as exc:
@@ -418,7 +420,7 @@ class Daemon:
                                        self.latch.faulted, hold=switched)
             self.control_time.add(time.perf_counter() - c0)
             cmd = np.asarray(out.gate.out)
-            if self.health["arm"].connected:
+            if arm_io and self.health["arm"].connected:
                 try:
                     await asyncio.wait_for(arm.command(cmd), io_timeout)
                 except (DeviceError, TimeoutError) as exc:
@@ -537,6 +539,22 @@ class Daemon:
         return await self.request_mode(mode)
 
     async def _handle_clear(self, request: dict[str, Any]) -> dict[str, Any]:
+        arm = self.devices.arm
+        servo_faults = [f for f in self.latch.faults
+                        if f["latched"] and f["source"].startswith("arm.")]
+        reset = getattr(arm, "clear_faults", None)
+        if servo_faults and reset is not None and self.health["arm"].connected:
+            # A servo's own alarm (e.g. a Dynamixel overload shutdown) persists until the
+            # driver resets it; then let a fresh reading show whether the cause has gone.
+            # The tick leaves the bus alone meanwhile (motion is stopped: faulted).
+            self._arm_maintenance = True
+            try:
+                await asyncio.wait_for(reset(), 5.0)
+            except (DeviceError, TimeoutError) as exc:
+                log.error("arm: could not reset servo faults: %s", exc)
+            finally:
+                self._arm_maintenance = False
+            await asyncio.sleep(3 * self.cfg.daemon.tick_s)
         cleared = self.latch.clear()
         if not self.latch.faulted:
             self.gate.reset()

@@ -83,3 +83,45 @@ def test_probe_reports_every_servo(tmp_path: Path, protocol: int,
         assert {"model", "firmware", "position_rad", "temperature_c", "voltage_v", "errors",
                 "return_delay_us"} <= set(s)
         assert s["answered"] and s["errors"] == []
+
+
+@pytest.mark.parametrize("protocol", [1, 2])
+async def test_servo_overload_latches_and_clears_through_the_status_socket(
+        tmp_path: Path, protocol: int) -> None:
+    from daemon.status import query
+
+    sim = ServoBusSimulator(protocol, return_delay_us=0)
+    port = sim.start()
+    replies: list[dict] = []
+    try:
+        cfg = from_mapping({"daemon": {"state_dir": str(tmp_path / "s"),
+                                       "event_loop": "asyncio"},
+                            "arm": {"driver": "dynamixel", "port": port, "protocol": protocol}})
+        _, emg, glove = fakes_from_config(cfg, person_for(cfg, 0), watch_elbow=False)
+        daemon = Daemon(cfg, Devices(_bento_arm(cfg), emg, glove),
+                        RunOptions(mode=Mode.RECORD, duration_s=6.0, record_dir=tmp_path / "r"))
+        task = asyncio.create_task(daemon.run())
+        loop = asyncio.get_running_loop()
+        end = loop.time() + 20
+        while daemon.tick_sched.stats().ticks < 10 and loop.time() < end:
+            await asyncio.sleep(0.02)
+        sim.inject_overload(4)  # wrist flexion
+        while not daemon.latch.faulted and loop.time() < end:
+            await asyncio.sleep(0.02)
+        replies.append(await query(daemon.status_path, {"cmd": "clear_faults"}))  # still loaded
+        sim.inject_overload(4, active=False)  # the cause removed; the servo's alarm remains
+        await asyncio.sleep(0.3)
+        replies.append(await query(daemon.status_path, {"cmd": "clear_faults"}))
+        summary = await asyncio.wait_for(task, 60)
+    finally:
+        sim.stop()
+    assert summary.exit_code == 0
+    assert replies[0]["faulted"] is True
+    assert replies[1]["faulted"] is False, replies[1]
+    assert [f for f in summary.faults if f["latched"]] == [], summary.faults
+    assert any(c["source"] == "arm.wrist_flex" for c in replies[1]["cleared"])
+    t = read_session(tmp_path / "r").streams["tick"]
+    faulted = t["faulted"].astype(bool)
+    assert faulted.any() and not faulted[-5:].any()
+    for j in cfg.arm.joints.names():
+        assert np.all(t[f"cmd_out_{j}"][faulted] == 0.0), j
