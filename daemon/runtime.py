@@ -187,6 +187,7 @@ class Daemon:
         self._max_cmd = np.zeros(len(self.names))
         self._pending_mode: tuple[Mode, asyncio.Future[dict[str, Any]]] | None = None
         self._arm_maintenance = False  # a servo reset owns the bus
+        self._silent: dict[str, float] = {}  # servo -> when it first missed a reply
         self._ready_sent = False
         self._started = clock()
         self._t0 = clock()
@@ -459,6 +460,16 @@ class Daemon:
                     self.warnings.pop(key, None)
                 continue
             seen.add((f.source, f.kind))
+            if f.kind == "timeout" and f.source != "arm":
+                # One servo missing one reply: its position is unknown this tick, so the gate
+                # stops that joint at once. Silence that lasts as long as stale feedback
+                # (safety.arm_stale_s) latches a fault like any other.
+                if f.active:
+                    first = self._silent.setdefault(f.source, reading.t)
+                    if reading.t - first < self.cfg.safety.arm_stale_s:
+                        continue
+                else:
+                    self._silent.pop(f.source, None)
             if f.active:
                 self.latch.raise_fault(f.source, f.kind, f.message)
             else:

@@ -32,7 +32,9 @@ async def test_record_mode_moves_the_simulated_bento_arm(tmp_path: Path, protoco
     try:
         cfg = from_mapping({"daemon": {"state_dir": str(tmp_path / "s"),
                                        "event_loop": "asyncio"},
-                            "arm": {"driver": "dynamixel", "port": port, "protocol": protocol}})
+                            "arm": {"driver": "dynamixel", "port": port, "protocol": protocol,
+                                    # the simulator shares this process's GIL
+                                    "timeout_margin_s": 0.012}})
         _, emg, glove = fakes_from_config(cfg, person_for(cfg, 0), watch_elbow=False)
         arm = _bento_arm(cfg)
         start = sim.positions()
@@ -96,7 +98,9 @@ async def test_servo_overload_latches_and_clears_through_the_status_socket(
     try:
         cfg = from_mapping({"daemon": {"state_dir": str(tmp_path / "s"),
                                        "event_loop": "asyncio"},
-                            "arm": {"driver": "dynamixel", "port": port, "protocol": protocol}})
+                            "arm": {"driver": "dynamixel", "port": port, "protocol": protocol,
+                                    # the simulator shares this process's GIL
+                                    "timeout_margin_s": 0.012}})
         _, emg, glove = fakes_from_config(cfg, person_for(cfg, 0), watch_elbow=False)
         daemon = Daemon(cfg, Devices(_bento_arm(cfg), emg, glove),
                         RunOptions(mode=Mode.RECORD, duration_s=6.0, record_dir=tmp_path / "r"))
