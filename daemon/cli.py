@@ -189,6 +189,16 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         if args.link:
             argv += ["--link", args.link]
         return servo_bus.main(argv)
+    if args.what == "glove":
+        from daemon.synthetic import person_for
+        from drivers.sim import glove_sim
+
+        cfg = _config(args)
+        argv = ["--sensors", str(cfg.glove.sensors), "--rate", str(cfg.glove.rate_hz),
+                "--seed", str(args.seed)]
+        if args.link:
+            argv += ["--link", args.link]
+        return glove_sim.main(argv, person=person_for(cfg, args.seed))
     if args.what != "demonstration":
         return _not_built(f"simulate {args.what}")
     from daemon.synthetic import generate_demonstration
@@ -219,7 +229,7 @@ def _devices(cfg: Config, seed: int = 0) -> Any:
     from daemon.synthetic import person_for
     from drivers.fake import fakes_from_config
 
-    built = {"arm": ("sim", "dynamixel"), "emg": ("sim",), "glove": ("sim",)}
+    built = {"arm": ("sim", "dynamixel"), "emg": ("sim",), "glove": ("sim", "cyberglove")}
     chosen = {"arm": cfg.arm.driver, "emg": cfg.emg.driver, "glove": cfg.glove.driver}
     unbuilt = [f"{k}.driver = {v!r}" for k, v in chosen.items() if v not in built[k]]
     if unbuilt:
@@ -230,7 +240,21 @@ def _devices(cfg: Config, seed: int = 0) -> Any:
                                         watch_elbow=cfg.arm.driver == "sim")
     if cfg.arm.driver == "dynamixel":
         arm = _bento_arm(cfg)
+    if cfg.glove.driver == "cyberglove":
+        glove = _cyberglove(cfg)
     return Devices(arm, emg, glove)
+
+
+def _cyberglove(cfg: Config) -> Any:
+    from drivers.cyberglove.calibration import CalibrationError
+    from drivers.cyberglove.driver import CyberGlove
+
+    g = cfg.glove
+    try:
+        return CyberGlove(g.port, g.baud, n_sensors=g.sensors, rate_hz=g.rate_hz,
+                          calibration=g.calibration)
+    except CalibrationError as exc:
+        raise UsageError(f"glove.calibration: {exc}") from None
 
 
 def _bento_arm(cfg: Config) -> Any:
@@ -373,10 +397,20 @@ def cmd_probe(args: argparse.Namespace) -> int:
                          "protocol": a.protocol, "servos": servos}
     else:
         report["arm"] = {"driver": cfg.arm.driver, "note": "simulated in process"}
-    for dev in ("emg", "glove"):
-        report[dev] = {"driver": getattr(cfg, dev).driver,
-                       "note": "simulated in process" if getattr(cfg, dev).driver == "sim"
-                       else "probe for this driver is not built yet"}
+    if cfg.glove.driver == "cyberglove":
+        from drivers.cyberglove.driver import probe as probe_glove
+
+        try:
+            report["glove"] = {"driver": "cyberglove", "port": cfg.glove.port,
+                               **asyncio.run(probe_glove(cfg.glove.port, cfg.glove.baud))}
+        except Exception as exc:  # a probe reports, it does not crash
+            report["glove"] = {"driver": "cyberglove", "port": cfg.glove.port,
+                               "error": str(exc)}
+    else:
+        report["glove"] = {"driver": cfg.glove.driver, "note": "simulated in process"}
+    report["emg"] = {"driver": cfg.emg.driver,
+                     "note": "simulated in process" if cfg.emg.driver == "sim"
+                     else "probe for this driver is not built yet"}
     if args.json:
         _print_json(report)
         return EXIT_OK
@@ -385,6 +419,40 @@ def cmd_probe(args: argparse.Namespace) -> int:
                                                    else ""))
         for s in info.get("servos", []):
             print("  " + ", ".join(f"{k} {v}" for k, v in s.items()))
+        extra = {k: v for k, v in info.items() if k not in ("driver", "note", "servos")}
+        if extra:
+            print("  " + ", ".join(f"{k} {v}" for k, v in extra.items()))
+    return EXIT_OK
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    import asyncio
+
+    cfg = _config(args)
+    if args.what == "emg":
+        return _not_built("calibrate emg")
+    if cfg.glove.driver != "cyberglove":
+        raise UsageError("calibrate glove: set [glove] driver = \"cyberglove\" and its port "
+                         "(a simulated glove needs no calibration)")
+    if not args.out:
+        raise UsageError("calibrate glove: --out FILE.json is required")
+    from drivers.cyberglove.calibration import DEFAULT_POSES, calibrate
+
+    glove = _cyberglove(cfg)
+
+    async def prompt(text: str) -> None:
+        await asyncio.to_thread(input, f"{text}  [Enter when ready] ")
+
+    async def run() -> Any:
+        await glove.connect()
+        try:
+            return await calibrate(glove, DEFAULT_POSES, prompt)
+        finally:
+            await glove.close()
+
+    cal = asyncio.run(run())
+    cal.save(args.out)
+    print(f"glove calibration written to {args.out}; set [glove] calibration = \"{args.out}\"")
     return EXIT_OK
 
 
@@ -484,7 +552,8 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("calibrate", help="guided EMG or glove calibration")
     s.add_argument("what", choices=["emg", "glove"])
     cfg_arg(s)
-    s.set_defaults(func=lambda a: _stub(f"calibrate {a.what}")(a))
+    s.add_argument("--out", metavar="FILE", help="where to write the calibration file")
+    s.set_defaults(func=cmd_calibrate)
 
     s = sub.add_parser("status", help="ask the running daemon")
     s.add_argument("--json", action="store_true")

@@ -284,7 +284,7 @@ class Daemon:
                 health.connected = False
                 health.last_error = msg
                 if latch:
-                    self.latch.raise_fault(name, str(kind), msg)
+                    self._raise_fault(name, str(kind), msg)
                 else:
                     self.warnings[name] = msg
                     log.warning("%s: %s (reconnecting)", name, msg)
@@ -333,8 +333,12 @@ class Daemon:
         glove = self.devices.glove
         fingers = list(self.cfg.targets.finger_sensors)
         pitch = self.controller.pitch_sensor
+        announced = False
         while not self.stop_event.is_set():
             rec = await glove.read()
+            if not announced and self.recorder is not None:
+                self._buzz("record_start")  # the wearer feels that recording has begun
+                announced = True
             self.warnings.pop("glove", None)
             a = rec.angles
             self.inputs.pitch = float(a[pitch]) if a.size > pitch else math.nan
@@ -368,7 +372,7 @@ class Daemon:
                     raise
                 except Exception as exc:
                     health.last_error = str(exc)
-                    self.latch.raise_fault("arm", str(getattr(exc, "kind", "error")),
+                    self._raise_fault("arm", str(getattr(exc, "kind", "error")),
                                            str(exc))
                     delay = BACKOFF_S[min(attempt, len(BACKOFF_S) - 1)]
                     attempt += 1
@@ -379,12 +383,27 @@ class Daemon:
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self.stop_event.wait(), 0.05)
 
+    def _raise_fault(self, source: str, kind: str, message: str) -> None:
+        was = self.latch.faulted
+        self.latch.raise_fault(source, kind, message)
+        if not was and self.latch.faulted:
+            self._buzz("fault")
+
+    def _buzz(self, pattern: str) -> None:
+        """CyberTouch feedback to the wearer (recording start/stop, a fault), if fitted."""
+        buzz = getattr(self.devices.glove, "buzz", None)
+        if buzz is not None and self.health["glove"].connected:
+            try:
+                buzz(pattern)
+            except Exception as exc:
+                log.debug("glove: buzz %s failed: %s", pattern, exc)
+
     def _arm_failed(self, exc: BaseException) -> None:
         kind = "timeout" if isinstance(exc, TimeoutError) else getattr(exc, "kind", "error")
         msg = str(exc) or "no reply from the arm"
         self.health["arm"].connected = False
         self.health["arm"].last_error = msg
-        self.latch.raise_fault("arm", str(kind), msg)
+        self._raise_fault("arm", str(kind), msg)
         self._event("device_error", device="arm", error=str(kind), message=msg)
 
     # -- the tick ----------------------------------------------------------------------------
@@ -471,7 +490,7 @@ class Daemon:
                 else:
                     self._silent.pop(f.source, None)
             if f.active:
-                self.latch.raise_fault(f.source, f.kind, f.message)
+                self._raise_fault(f.source, f.kind, f.message)
             else:
                 self.latch.condition_cleared(f.source, f.kind)
         # Device faults no longer reported are gone from the device.
@@ -734,6 +753,9 @@ class Daemon:
                     await asyncio.wait_for(arm.torque(False), 0.25)
             except (DeviceError, TimeoutError) as exc:
                 log.error("could not stop the arm cleanly: %s", exc)
+        if self.recorder is not None:
+            self._buzz("record_stop")
+            await asyncio.sleep(0)  # let the buzz command go out before the port closes
         for dev in (self.devices.emg, self.devices.glove, arm):
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(dev.close(), 0.2)

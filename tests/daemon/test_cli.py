@@ -64,8 +64,8 @@ def test_console_script_train_has_no_progress_bar_when_piped(files: dict) -> Non
 
 
 @pytest.mark.parametrize("cmd", [
-                                 ["simulate", "emg"], ["simulate", "glove"], ["simulate", "all"],
-                                 ["calibrate", "emg"], ["calibrate", "glove"]])
+                                 ["simulate", "emg"], ["simulate", "all"],
+                                 ["calibrate", "emg"]])
 def test_unbuilt_subcommands_say_so(cmd: list[str], capsys: pytest.CaptureFixture) -> None:
     assert main(cmd) == 2
     assert "not built yet" in capsys.readouterr().err

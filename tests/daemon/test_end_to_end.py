@@ -129,3 +129,55 @@ async def test_servo_overload_latches_and_clears_through_the_status_socket(
     assert faulted.any() and not faulted[-5:].any()
     for j in cfg.arm.joints.names():
         assert np.all(t[f"cmd_out_{j}"][faulted] == 0.0), j
+
+
+async def test_record_mode_through_the_servo_bus_and_the_glove_on_ptys(tmp_path: Path) -> None:
+    """Arm and glove through their real drivers and wire protocols; the glove targets follow
+    the same virtual person as the (in-process) EMG, from one shared start time."""
+    import time
+
+    from daemon.cli import _cyberglove
+    from drivers.sim.glove_sim import GloveSimulator
+
+    sim = ServoBusSimulator(1, return_delay_us=0)
+    arm_port = sim.start()
+    cfg0 = from_mapping({})
+    person = person_for(cfg0, 0)
+    t0 = time.monotonic()
+    glove_sim = GloveSimulator(person, start_t=t0)
+    glove_port = glove_sim.start()
+    try:
+        cfg = from_mapping({"daemon": {"state_dir": str(tmp_path / "s"),
+                                       "event_loop": "asyncio"},
+                            "arm": {"driver": "dynamixel", "port": arm_port,
+                                    "timeout_margin_s": 0.012},
+                            "glove": {"driver": "cyberglove", "port": glove_port}})
+        _, emg, _ = fakes_from_config(cfg, person, watch_elbow=False, start_t=t0)
+        daemon = Daemon(cfg, Devices(_bento_arm(cfg), emg, _cyberglove(cfg)),
+                        RunOptions(mode=Mode.RECORD, duration_s=3.0, record_dir=tmp_path / "r"))
+        summary = await asyncio.wait_for(daemon.run(), 60)
+        touch = list(glove_sim.actuator_log)
+    finally:
+        glove_sim.stop()
+        sim.stop()
+    assert summary.exit_code == 0, summary.errors
+    assert [f for f in summary.faults if f["latched"]] == []
+    s = read_session(tmp_path / "r")
+    glove = s.streams["glove"]
+    assert 200 <= len(glove) <= 360  # ~100 Hz for ~3 s
+    t = s.streams["tick"]
+    # The glove's wrist pitch and fingers gave the wrist-flexion and hand targets; they match
+    # the person model within the calibration's accuracy.
+    from daemon.synthetic import target_map
+
+    rows = np.isfinite(t["target_wrist_flex"])
+    assert rows.sum() > 50
+    person_t = t["t"][rows] + (daemon._t0 - t0)
+    pose = person.glove(person_t, 18)
+    want = target_map(cfg).map(pose[:, 16], person.wrist_roll(person_t),
+                               pose[:, list(cfg.targets.finger_sensors)].mean(axis=1))
+    err = np.abs(t["target_wrist_flex"][rows] - want["wrist_flex"])
+    assert np.median(err) < 0.05
+    assert np.median(np.abs(t["target_hand"][rows] - want["hand"])) < 0.1
+    # The wearer felt the recording start (and stop) on the CyberTouch.
+    assert touch, "no CyberTouch command arrived"

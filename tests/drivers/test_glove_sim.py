@@ -1,0 +1,275 @@
+"""The wire-level glove simulator, talked to byte by byte through its pty (no driver)."""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+import tty
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.cyberglove import protocol as P
+from drivers.cyberglove.calibration import default_calibration
+from drivers.fake import FakeGlove
+from drivers.sim.glove_sim import GloveSimulator
+from drivers.sim.person import VirtualPerson
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+class Port:
+    """A raw client of the pty."""
+
+    def __init__(self, path: str) -> None:
+        self.fd = os.open(path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        tty.setraw(self.fd)
+
+    def close(self) -> None:
+        os.close(self.fd)
+
+    def write(self, data: bytes) -> None:
+        os.write(self.fd, data)
+
+    def read(self, n: int, timeout: float = 3.0) -> bytes:
+        out = b""
+        end = time.monotonic() + timeout
+        while len(out) < n:
+            left = end - time.monotonic()
+            if left <= 0 or not select.select([self.fd], [], [], left)[0]:
+                raise AssertionError(f"timed out after {out!r}")
+            out += os.read(self.fd, n - len(out))
+        return out
+
+    def drain(self, quiet: float = 0.1) -> bytes:
+        out = b""
+        while select.select([self.fd], [], [], quiet)[0]:
+            chunk = os.read(self.fd, 65536)
+            if not chunk:
+                break
+            out += chunk
+        return out
+
+    def ask(self, data: bytes, n: int) -> bytes:
+        self.write(data)
+        return self.read(n)
+
+
+@pytest.fixture
+def sim(tmp_path: Path) -> Iterator[GloveSimulator]:
+    with GloveSimulator(seed=1, link=tmp_path / "glove") as s:
+        yield s
+
+
+@pytest.fixture
+def port(sim: GloveSimulator) -> Iterator[Port]:
+    p = Port(sim.path)
+    yield p
+    p.close()
+
+
+def test_query_replies_are_byte_exact(tmp_path: Path) -> None:
+    with GloveSimulator(n_sensors=22, right_handed=False, link=tmp_path / "g") as sim:
+        p = Port(sim.path)
+        try:
+            assert p.ask(b"?S", 4) == b"?S\x16\x00"
+            assert p.ask(b"?N", 4) == b"?N\x16\x00"
+            assert p.ask(b"?G", 4) == b"?G\x03\x00"  # 3 = initialised and plugged in
+            assert p.ask(b"?R", 4) == b"?R\x00\x00"  # left-handed
+            assert p.ask(b"?P", 6) == b"?P\x01\x80\x02\x00"  # glove in, valid, CyberTouch
+            assert p.ask(b"?T", 7) == b"?T\x04\x80\x00\x01\x00"  # 1152 · 1: 100 Hz
+            assert p.ask(b"?K", 6) == b"?K\xff\xff\x3f\x00"  # 22 sensors fitted
+            assert p.ask(b"?A", 9) == b"?A" + bytes(6) + b"\x00"
+            assert p.ask(b"?U", 4) == b"?U\x00\x00"
+        finally:
+            p.close()
+
+
+def test_set_commands_and_errors(sim: GloveSimulator, port: Port) -> None:
+    assert port.ask(b"U\x01", 2) == b"U\x00"
+    assert port.ask(b"?U", 4) == b"?U\x01\x00"
+    assert port.ask(b"T\x0a\x00\x00\x01", 2) == b"T\x00"  # 2560 ticks: 45 Hz
+    assert sim.period_words == (2560, 1)
+    assert port.ask(b"T\x00\x01\x00\x01", 4) == b"Tes\x00"  # faster than the line
+    assert port.ask(b"N\x30", 4) == b"Nen\x00"  # more sensors than the glove has
+    assert port.ask(b"F\x02", 4) == b"Fen\x00"
+    assert port.ask(b"Z", 3) == b"e?\x00"
+    assert port.ask(b"?Z", 5) == b"?Ze?\x00"
+    assert port.ask(b"A\x01\x05\xc8", 2) == b"A\x00"
+    assert port.ask(b"A\x01\x07\xc8", 4) == b"Aen\x00"  # there is no actuator 7
+    assert port.ask(b"A\xff\x01\x02\x03\x04\x05\x06", 2) == b"A\x00"
+    assert [a for _, a in sim.actuator_log] == [(0, 0, 0, 0, 0, 200), (1, 2, 3, 4, 5, 6)]
+    assert port.ask(b"^R", 5) == b"^R\r\n\x00"  # restart: defaults again
+    assert port.ask(b"?U", 4) == b"?U\x00\x00" and sim.period_words == (1152, 1)
+
+
+def test_no_cybertouch_refuses_actuators(tmp_path: Path) -> None:
+    with GloveSimulator(cybertouch=False, link=tmp_path / "g") as sim:
+        p = Port(sim.path)
+        try:
+            assert p.ask(b"A\x01\x00\x10", 3) == b"e?\x00"
+            assert p.ask(b"?A", 5) == b"?Ae?\x00"
+            assert p.ask(b"?P", 6)[4] == 0  # byte 3: no CyberTouch bit
+        finally:
+            p.close()
+
+
+def test_poll_records(sim: GloveSimulator, port: Port) -> None:
+    rec = port.ask(b"G", 20)  # 18 sensors: 20 bytes
+    assert rec[0:1] == b"G" and rec[-1] == 0 and 0 not in rec[1:-1]
+    port.ask(b"U\x01", 2)
+    port.ask(b"D\x01", 2)
+    rec = port.ask(b"G", 26)  # + 5 timestamp bytes + status
+    (ev,) = P.GloveClient(P.RecordLayout(18, True, True)).receive(rec)
+    assert isinstance(ev, P.Record) and ev.kind == "G" and ev.status == 1
+    sim.hold_pose(np.full(18, 0.25))
+    (ev,) = P.GloveClient(P.RecordLayout(18, True, True)).receive(port.ask(b"G", 26))
+    cal = default_calibration(18)
+    np.testing.assert_allclose(cal.apply(np.frombuffer(ev.values, np.uint8)), 0.25,
+                               atol=cal.accuracy() + 1e-12)
+
+
+@pytest.mark.parametrize("stop", [b"\x03", b"^c"])
+def test_stream_starts_and_stops(sim: GloveSimulator, port: Port, stop: bytes) -> None:
+    port.write(b"S")
+    first = port.read(60)
+    assert first[0:1] == b"S" and sim.streaming
+    port.write(stop)
+    rest = port.drain()
+    assert not sim.streaming
+    events = P.GloveClient(P.RecordLayout(18)).receive(first + rest)
+    assert all(isinstance(e, P.Record) and e.kind == "S" for e in events)
+    assert port.drain(0.15) == b""  # nothing after the stop
+    assert port.ask(b"?G", 4) == b"?G\x03\x00"  # and it answers again
+
+
+def test_stream_follows_the_person_on_a_shared_timeline(tmp_path: Path) -> None:
+    person = VirtualPerson(7)
+    t0 = time.monotonic() - 5.0  # the person started 5 s ago
+    with GloveSimulator(person, start_t=t0, link=tmp_path / "g") as sim:
+        p = Port(sim.path)
+        try:
+            p.ask(b"D\x01", 2)
+            p.write(b"S")
+            data = p.read(25 * 30)
+            p.write(b"\x03")
+        finally:
+            p.close()
+    recs = [e for e in P.GloveClient(P.RecordLayout(18, timestamp=True)).receive(data)
+            if isinstance(e, P.Record)]
+    j = np.array([r.timestamp for r in recs]) // 1152
+    assert len(recs) >= 29 and np.all(np.diff(j) == 1)
+    assert j[0] >= 500  # the grid is the person's: record j is sampled at j · 10 ms
+    raw = np.array([np.frombuffer(r.values, np.uint8) for r in recs])
+    np.testing.assert_array_equal(raw, sim.expected_raw(j))
+    # the in-process fake glove of the same person and start time shows the same movement
+    fake = FakeGlove(person, start_t=t0, realtime=False)
+    cal = default_calibration(18)
+    for k, r in zip(j, raw, strict=True):
+        np.testing.assert_allclose(cal.apply(r), fake.record(int(k)).angles,
+                                   atol=cal.accuracy() + 1e-9)
+    assert fake.person_time(t0 + 12.5) == sim.person_time(t0 + 12.5) == 12.5
+
+
+def test_time_scale(tmp_path: Path) -> None:
+    sim = GloveSimulator(start_t=100.0, time_scale=10.0)
+    assert sim.person_time(101.0) == pytest.approx(10.0)
+    assert sim.record_time(1000) == pytest.approx(10.0)
+    with pytest.raises(ValueError):
+        GloveSimulator(time_scale=0.0)
+
+
+def test_detached_glove(sim: GloveSimulator, port: Port) -> None:
+    sim.detach_glove()
+    assert port.ask(b"?G", 4) == b"?G\x01\x00"
+    assert port.ask(b"G", 4) == b"Geg\x00"
+    assert port.ask(b"?P", 6)[2] & 0x01 == 0  # byte 1: glove not in
+    port.write(b"S")
+    assert port.read(8) == b"Seg\x00Seg\x00"
+    port.write(b"\x03")
+    port.drain()
+    sim.attach_glove()
+    assert port.ask(b"?G", 4) == b"?G\x03\x00"
+
+
+def test_garbage_injection_and_corrupt_records(sim: GloveSimulator, port: Port) -> None:
+    sim.inject_garbage(b"\xde\xad\x00")
+    assert port.read(3) == b"\xde\xad\x00"
+    sim.corrupt_records(1)
+    port.write(b"S")
+    data = port.read(40)
+    port.write(b"\x03")
+    assert 0 in data[1:19]  # a NUL inside the first record
+    assert sim.corrupted_records == 1
+
+
+def test_unplug_and_replug(sim: GloveSimulator, port: Port, tmp_path: Path) -> None:
+    old = sim.pty_path
+    sim.unplug()
+    try:
+        gone = os.read(port.fd, 100) == b""
+    except OSError:
+        gone = True  # EIO: the other side hung up
+    assert gone and not (tmp_path / "glove").exists()
+    path = sim.replug()
+    assert path == str(tmp_path / "glove") and os.path.realpath(path) == sim.pty_path
+    assert old is not None and sim.pty_path is not None
+    p2 = Port(path)
+    try:
+        assert p2.ask(b"?S", 4) == b"?S\x12\x00"
+    finally:
+        p2.close()
+
+
+def test_a_port_nobody_reads_drops_bytes(tmp_path: Path) -> None:
+    with GloveSimulator(streaming=True, time_scale=50.0, link=tmp_path / "g") as sim:
+        end = time.monotonic() + 10.0
+        while sim.dropped_bytes == 0 and time.monotonic() < end:
+            time.sleep(0.05)
+        assert sim.dropped_bytes > 0  # as a UART into a full buffer, not a blocked glove
+        assert sim.records_sent > 0
+
+
+def test_lifecycle() -> None:
+    sim = GloveSimulator()
+    with pytest.raises(RuntimeError):
+        _ = sim.path
+    path = sim.start()
+    assert os.path.exists(path)
+    with pytest.raises(RuntimeError):
+        sim.start()
+    sim.stop()
+    sim.stop()  # idempotent
+    with pytest.raises(ValueError):
+        GloveSimulator(n_sensors=20)
+
+
+def test_main_serves_until_sigterm(tmp_path: Path) -> None:
+    code = ("import sys; from drivers.sim.glove_sim import main; "
+            "raise SystemExit(main(sys.argv[1:]))")
+    proc = subprocess.Popen([sys.executable, "-c", code, "--sensors", "22", "--seed", "3"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        assert proc.stdout is not None
+        path = proc.stdout.readline().strip()
+        p = Port(path)
+        try:
+            assert p.ask(b"?S", 4) == b"?S\x16\x00"
+        finally:
+            p.close()
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["period_words"] == [1152, 1]
