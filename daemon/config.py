@@ -219,7 +219,8 @@ class TargetsConfig:
                              "pose) before the mirror: wrist_rot target = 2*pi - "
                              "(roll_offset + roll)", "rad")
     finger_sensors: list[int] = opt([4, 5, 6, 7], "glove sensors (0-based) averaged into "
-                                    "finger flexion; default index and middle MCP/PIP", "",
+                                    "finger flexion; default index and middle MCP/PIP of an "
+                                    "18-sensor glove (22 sensors: [4, 5, 7, 8])", "",
                                     _each(_non_negative))
     finger_closed_rad: float = opt(1.4, "mean finger flexion of a closed fist", "rad",
                                    _positive)
@@ -408,6 +409,12 @@ def _validate(cfg: Config) -> None:
         raise ConfigError("emg.triceps: must name at least one sensor slot")
     # Targets outside a (possibly narrowed) joint range are clamped to it by the target map.
     t = cfg.targets
+    for i, s in enumerate(t.finger_sensors):
+        if s >= cfg.glove.sensors:
+            raise ConfigError(f"targets.finger_sensors[{i}]: sensor {s} does not exist on a "
+                              f"{cfg.glove.sensors}-sensor glove (0..{cfg.glove.sensors - 1})")
+    if not t.finger_sensors:
+        raise ConfigError("targets.finger_sensors: must name at least one sensor")
     if t.hand_open_rad == t.hand_closed_rad:
         raise ConfigError("targets.hand_closed_rad: must differ from hand_open_rad")
     if cfg.training.window_s < d.tick_s:
