@@ -57,6 +57,16 @@ def wrap_angle(a: np.ndarray | float) -> np.ndarray:
     return (np.asarray(a, dtype=np.float64) + math.pi) % _TWO_PI - math.pi
 
 
+def _rows(x: np.ndarray | list[list[float]] | None, n: int) -> list[list[float]] | None:
+    if x is None or isinstance(x, list):
+        return x
+    return np.asarray(x, dtype=np.float64).reshape(n, 3).tolist()
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % _TWO_PI - math.pi
+
+
 def _unit(v: Sequence[float] | np.ndarray, what: str) -> np.ndarray:
     a = np.asarray(v, dtype=np.float64)
     if a.shape != (3,) or not np.isfinite(a).all():
@@ -238,7 +248,7 @@ class ComplementaryRoll:
                  full_tilt_rad: float = math.radians(25.0), accel_tolerance: float = 0.25,
                  gravity: float = STANDARD_GRAVITY, max_gap_s: float = 0.5) -> None:
         self.axis = _unit(axis, "axis")
-        self.reference = _reference_basis(self.axis, reference)
+        self._set_reference(reference)
         if not (math.isfinite(time_constant_s) and time_constant_s > 0):
             raise ValueError(f"time_constant_s must be > 0, got {time_constant_s!r}")
         if not 0.0 <= min_tilt_rad < full_tilt_rad <= math.pi / 2:
@@ -253,58 +263,77 @@ class ComplementaryRoll:
         self.max_gap_s = float(max_gap_s)
         self._roll: float | None = None
         self._t: float | None = None
+        self._rate = 0.0
 
     def set_neutral(self, acc: Sequence[float]) -> None:
         """Make the current pose, with specific force ``acc`` (sensor frame), the zero."""
-        self.reference = _reference_basis(self.axis, acc)
+        self._set_reference(acc)
         self._roll = 0.0
 
-    def _weights(self, acc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        roll_acc, tilt = accelerometer_roll(acc, self.axis, self.reference)
-        w_tilt = np.clip((tilt - self._sin_lo) / (self._sin_hi - self._sin_lo), 0.0, 1.0)
-        mag = np.linalg.norm(acc, axis=-1) / self.gravity
-        w_mag = np.clip(1.0 - np.abs(mag - 1.0) / self.accel_tolerance, 0.0, 1.0)
-        w = np.where(np.isfinite(roll_acc) & np.isfinite(mag), w_tilt * w_mag, 0.0)
-        return np.nan_to_num(roll_acc), w
+    def _set_reference(self, reference: Sequence[float]) -> None:
+        self.reference = _reference_basis(self.axis, reference)
+        self._axis = tuple(self.axis.tolist())
+        self._ref = tuple(self.reference.tolist())
+        self._e2 = tuple(np.cross(self.reference, self.axis).tolist())
 
     def update(self, t: np.ndarray, gyro: np.ndarray | None = None,
                acc: np.ndarray | None = None) -> np.ndarray:
         """Roll [rad] at each of the N sample times ``t`` [s] (increasing), from gyroscope
         rates (N, 3) [rad/s] and/or specific force (N, 3); continuous with earlier calls."""
-        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
-        n = t.size
+        # Scalar Python per sample: an IMU chunk is 1–4 samples, where numpy's per-call
+        # overhead would cost far more than the arithmetic. Lists are taken as they are.
+        tl = t if isinstance(t, list) else np.atleast_1d(np.asarray(t, np.float64)).tolist()
+        n = len(tl)
         if gyro is None and acc is None:
             raise ValueError("need a gyroscope or an accelerometer (or both)")
-        rate = np.zeros(n)
-        if gyro is not None:
-            g = np.asarray(gyro, dtype=np.float64).reshape(n, 3)
-            rate = np.nan_to_num(g @ self.axis)
-        if acc is not None:
-            roll_acc, w = self._weights(np.asarray(acc, dtype=np.float64).reshape(n, 3))
-        else:
-            roll_acc, w = np.zeros(n), np.zeros(n)
+        ux, uy, uz = self._axis
+        ax, ay, az = self._ref
+        bx, by, bz = self._e2
+        gl = _rows(gyro, n)
+        al = _rows(acc, n)
+        lo, span = self._sin_lo, self._sin_hi - self._sin_lo
+        g0, tol, tau, max_gap = self.gravity, self.accel_tolerance, self.time_constant_s, \
+            self.max_gap_s
         out = np.empty(n)
-        roll, t_prev, tau = self._roll, self._t, self.time_constant_s
+        roll, t_prev, r_prev = self._roll, self._t, self._rate
         for i in range(n):
-            ti = float(t[i])
+            ti = tl[i]
+            ri = 0.0
+            if gl is not None:
+                gx, gy, gz = gl[i]
+                ri = gx * ux + gy * uy + gz * uz
+                if not math.isfinite(ri):
+                    ri = 0.0
+            w = 0.0
+            r_acc = 0.0
+            if al is not None:
+                x, y, z = al[i]
+                c = x * ax + y * ay + z * az
+                sn = x * bx + y * by + z * bz
+                norm = math.sqrt(x * x + y * y + z * z)
+                if norm > 0.0 and math.isfinite(norm):
+                    r_acc = math.atan2(sn, c)
+                    w_tilt = min(max((math.hypot(c, sn) / norm - lo) / span, 0.0), 1.0)
+                    w_mag = min(max(1.0 - abs(norm / g0 - 1.0) / tol, 0.0), 1.0)
+                    w = w_tilt * w_mag
             gap = math.inf if t_prev is None else ti - t_prev
-            if roll is None or gap > self.max_gap_s:
-                if w[i] > 0.0:
-                    seed = float(roll_acc[i])
+            if roll is None or gap > max_gap:
+                if w > 0.0:
+                    seed = r_acc
                     if roll is not None:  # same turn as before the gap
-                        seed = roll + float(wrap_angle(seed - roll))
+                        seed = roll + _wrap(seed - roll)
                     roll = seed
                 elif roll is None:
                     roll = 0.0
             else:
                 dt = max(gap, 0.0)
-                roll = roll + rate[i] * dt
-                k = w[i] * dt / (tau + dt)
+                roll = roll + 0.5 * (r_prev + ri) * dt  # trapezoid: exact for linear rates
+                k = w * dt / (tau + dt)
                 if k > 0.0:
-                    roll = roll + k * float(wrap_angle(roll_acc[i] - roll))
-            t_prev = ti
+                    roll = roll + k * _wrap(r_acc - roll)
+            t_prev, r_prev = ti, ri
             out[i] = roll
-        self._roll, self._t = roll, t_prev
+        self._roll, self._t, self._rate = roll, t_prev, r_prev
         return out
 
     @property
@@ -315,6 +344,7 @@ class ComplementaryRoll:
     def reset(self) -> None:
         self._roll = None
         self._t = None
+        self._rate = 0.0
 
 
 def estimator_for(kind: str, *, axis: Sequence[float] = (1.0, 0.0, 0.0),
