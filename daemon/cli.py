@@ -199,6 +199,18 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         if args.link:
             argv += ["--link", args.link]
         return glove_sim.main(argv, person=person_for(cfg, args.seed))
+    if args.what == "emg":
+        from drivers.sim import trigno_server
+
+        cfg = _config(args)
+        e = cfg.emg
+        argv = ["--seed", str(args.seed), "--host", e.host,
+                "--command-port", str(e.command_port), "--emg-port", str(e.emg_port),
+                "--aux-port", str(e.aux_port), "--port-set", e.port_set,
+                "--wrist-imu", str(e.wrist_imu),
+                "--biceps", ",".join(map(str, e.biceps)),
+                "--triceps", ",".join(map(str, e.triceps))]
+        return trigno_server.main(argv)
     if args.what != "demonstration":
         return _not_built(f"simulate {args.what}")
     from daemon.synthetic import generate_demonstration
@@ -224,47 +236,12 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 # run / status / export
 
 def _devices(cfg: Config, seed: int = 0) -> Any:
-    """The configured devices; "sim" gives in-process simulated devices."""
-    from daemon.runtime import Devices
-    from daemon.synthetic import person_for
-    from drivers.fake import fakes_from_config
+    from daemon.devices import DeviceConfigError, build_devices
 
-    built = {"arm": ("sim", "dynamixel"), "emg": ("sim",), "glove": ("sim", "cyberglove")}
-    chosen = {"arm": cfg.arm.driver, "emg": cfg.emg.driver, "glove": cfg.glove.driver}
-    unbuilt = [f"{k}.driver = {v!r}" for k, v in chosen.items() if v not in built[k]]
-    if unbuilt:
-        raise UsageError(f"{', '.join(unbuilt)}: that device driver is not built yet in this "
-                         f"version of bento-lfd")
-    # The simulated person watches the robot's elbow only when the arm is simulated too.
-    arm, emg, glove = fakes_from_config(cfg, person_for(cfg, seed),
-                                        watch_elbow=cfg.arm.driver == "sim")
-    if cfg.arm.driver == "dynamixel":
-        arm = _bento_arm(cfg)
-    if cfg.glove.driver == "cyberglove":
-        glove = _cyberglove(cfg)
-    return Devices(arm, emg, glove)
-
-
-def _cyberglove(cfg: Config) -> Any:
-    from drivers.cyberglove.calibration import CalibrationError
-    from drivers.cyberglove.driver import CyberGlove
-
-    g = cfg.glove
     try:
-        return CyberGlove(g.port, g.baud, n_sensors=g.sensors, rate_hz=g.rate_hz,
-                          calibration=g.calibration)
-    except CalibrationError as exc:
-        raise UsageError(f"glove.calibration: {exc}") from None
-
-
-def _bento_arm(cfg: Config) -> Any:
-    from drivers.bento import BentoArm
-
-    a = cfg.arm
-    return BentoArm.from_config(a, max_velocity=cfg.safety.max_velocity, retries=a.retries,
-                                margin_s=a.timeout_margin_s, watchdog_s=a.watchdog_s,
-                                temperature_warning_c=a.temperature_warning_c,
-                                temperature_error_c=a.temperature_error_c)
+        return build_devices(cfg, seed)
+    except DeviceConfigError as exc:
+        raise UsageError(str(exc)) from None
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -365,7 +342,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if not (math.isfinite(minutes) and minutes > 0):
         raise UsageError(f"--minutes must be > 0, got {minutes}")
     logging.getLogger().setLevel((args.log_level or "warning").upper())
-    result = run_demo(cfg, Path(args.out), lambda c, seed: _devices(c, seed),
+    from daemon.devices import SimulatedRig
+
+    result = run_demo(cfg, Path(args.out), SimulatedRig,
                       record_s=args.record_s, deploy_s=args.deploy_s, minutes=minutes,
                       seed=args.seed, progress=not args.json)
     if args.json:
@@ -408,9 +387,18 @@ def cmd_probe(args: argparse.Namespace) -> int:
                                "error": str(exc)}
     else:
         report["glove"] = {"driver": cfg.glove.driver, "note": "simulated in process"}
-    report["emg"] = {"driver": cfg.emg.driver,
-                     "note": "simulated in process" if cfg.emg.driver == "sim"
-                     else "probe for this driver is not built yet"}
+    if cfg.emg.driver == "trigno":
+        from drivers.trigno import probe as probe_trigno
+
+        e = cfg.emg
+        try:
+            report["emg"] = {"driver": "trigno", "host": e.host,
+                             **asyncio.run(probe_trigno(e.host, e.command_port, e.emg_port,
+                                                        e.aux_port, port_set=e.port_set))}
+        except Exception as exc:  # a probe reports, it does not crash
+            report["emg"] = {"driver": "trigno", "host": e.host, "error": str(exc)}
+    else:
+        report["emg"] = {"driver": cfg.emg.driver, "note": "simulated in process"}
     if args.json:
         _print_json(report)
         return EXIT_OK
@@ -425,12 +413,44 @@ def cmd_probe(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _calibrate_emg(cfg: Config, args: argparse.Namespace) -> int:
+    import asyncio
+
+    from policy.emg_calibration import CalibrationError, calibrate, save_calibration
+
+    if not args.out:
+        raise UsageError("calibrate emg: --out FILE.json is required")
+    emg = _devices(cfg).emg
+
+    async def prompt(text: str) -> None:
+        await asyncio.to_thread(input, f"{text}  [Enter when ready] ")
+
+    how: dict[str, Any] = {}
+
+    async def run() -> Any:
+        await emg.connect()
+        try:
+            return await calibrate(emg, {"biceps": cfg.emg.biceps, "triceps": cfg.emg.triceps},
+                                   5.0, prompt, tau=cfg.emg.tau, report=how)
+        finally:
+            await emg.close()
+
+    try:
+        norm = asyncio.run(run())
+    except CalibrationError as exc:
+        print(f"bento-lfd calibrate emg: {exc}", file=sys.stderr)
+        return EXIT_RUNTIME
+    save_calibration(args.out, norm, tau=cfg.emg.tau, how=how)
+    print(f"EMG calibration written to {args.out}; set [emg] calibration = \"{args.out}\"")
+    return EXIT_OK
+
+
 def cmd_calibrate(args: argparse.Namespace) -> int:
     import asyncio
 
     cfg = _config(args)
     if args.what == "emg":
-        return _not_built("calibrate emg")
+        return _calibrate_emg(cfg, args)
     if cfg.glove.driver != "cyberglove":
         raise UsageError("calibrate glove: set [glove] driver = \"cyberglove\" and its port "
                          "(a simulated glove needs no calibration)")
@@ -438,7 +458,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         raise UsageError("calibrate glove: --out FILE.json is required")
     from drivers.cyberglove.calibration import DEFAULT_POSES, calibrate
 
-    glove = _cyberglove(cfg)
+    glove = _devices(cfg).glove
 
     async def prompt(text: str) -> None:
         await asyncio.to_thread(input, f"{text}  [Enter when ready] ")

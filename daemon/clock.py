@@ -10,7 +10,8 @@ Guarantees:
   one clock resolution of the deadline and uvloop (libuv) keeps millisecond time and can
   wake ~0.6 ms early. After every sleep the clock is read again; a wake-up more than
   ``spin_s`` early sleeps again for the remainder, and the last ``spin_s`` is covered
-  by a short ``sleep(0)`` spin (it yields to other tasks at every step).
+  by a busy wait that yields to nothing, so no other callback on the loop can delay the tick
+  (at most ``spin_s`` of CPU per tick; with an injected test clock, a ``sleep(0)`` spin).
 * **Explicit missed-tick policy: skip and resynchronise.** When the clock is already
   past one or more whole further deadlines, those ticks are skipped (counted in
   `skipped`) and the tick runs at once for the latest deadline that has passed, so the
@@ -41,7 +42,7 @@ HIST_EDGES_MS: tuple[float, ...] = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.
 
 # The last stretch before a deadline is covered by sleep(0) steps: below ~1 ms a timer
 # cannot be trusted (libuv has millisecond resolution and can fire ~1 ms early).
-DEFAULT_SPIN_S = 0.001
+DEFAULT_SPIN_S = 0.002  # busy-wait window before a deadline: covers callbacks up to ~2 ms
 
 # At most one "ticks skipped" warning per this many seconds (an overloaded machine would
 # otherwise flood the journal at tick rate).
@@ -154,6 +155,7 @@ class TickScheduler:
         self._period = period
         self._clock = clock
         self._sleep = sleep if sleep is not None else asyncio.sleep
+        self._busy_spin = sleep is None and clock is time.monotonic
         self._spin_s = float(spin_s)
         self._history = history
         # Preallocated rings: steady-state ticks write into these and allocate nothing that
@@ -228,9 +230,17 @@ class TickScheduler:
         now = clock()
         while now < deadline:
             remaining = deadline - now
-            # Far out: sleep the whole remainder (the timer may fire early; the loop
-            # re-checks). Close in: spin on sleep(0), which still lets other tasks run.
-            await self._sleep(remaining if remaining > self._spin_s else 0)
+            if remaining > self._spin_s:
+                # Far out: sleep until about spin_s before the deadline (timers fire early
+                # or late by up to a millisecond; the loop re-checks).
+                await self._sleep(remaining - self._spin_s if self._busy_spin else remaining)
+            elif self._busy_spin:
+                # The last stretch: a busy wait that yields to nothing, so no other callback
+                # on the loop can make the tick late (at most spin_s of CPU per tick).
+                while clock() < deadline:
+                    pass
+            else:
+                await self._sleep(0)  # an injected (test) clock advances on sleep
             now = clock()
 
         skipped_now = 0

@@ -189,6 +189,17 @@ class EmgConfig:
                      _positive)
     calibration: str = opt("", "per-channel normalisation file from `bento-lfd calibrate "
                            "emg`; empty: use rest/mvc")
+    port_set: str = opt("im", "data ports of the base station: \"im\" (Trigno IM/Avanti, "
+                        "50043/50044) or \"legacy\" (50041/50042); emg_port/aux_port override",
+                        "", _one_of("im", "legacy"))
+    forearm_axis: list[float] = opt([1.0, 0.0, 0.0], "the training forearm's long axis in the "
+                                    "wrist IMU's frame (roll is the twist about it)")
+    roll_time_constant_s: float = opt(0.5, "complementary filter of the wrist roll (gyroscope "
+                                      "vs gravity), when the sensor streams no orientation",
+                                      "s", _positive)
+    stale_timeout_s: float = opt(0.5, "a data port silent this long while started is a lost "
+                                 "link (reconnect); the safety layer's emg_stale_s acts first",
+                                 "s", _positive)
 
 
 @dataclass(frozen=True)
@@ -398,6 +409,8 @@ def _validate(cfg: Config) -> None:
         raise ConfigError(f"arm.temperature_warning_c: must be below temperature_error_c "
                           f"({cfg.arm.temperature_error_c}), got {cfg.arm.temperature_warning_c}")
     e = cfg.emg
+    if len(e.forearm_axis) != 3 or not any(abs(v) > 0 for v in e.forearm_axis):
+        raise ConfigError(f"emg.forearm_axis: must be a non-zero 3-vector, got {e.forearm_axis}")
     if e.mvc <= e.rest:
         raise ConfigError(f"emg.mvc: must be > emg.rest ({e.rest}), got {e.mvc}")
     overlap = set(e.biceps) & set(e.triceps)

@@ -29,10 +29,11 @@ from daemon import learners
 from daemon.config import Config
 from daemon.controller import Mode
 from daemon.export import demonstration_from_recording
-from daemon.runtime import Daemon, Devices, RunOptions
+from daemon.runtime import Daemon, RunOptions
 from policy.training import Replay, reactive_replay, train, warm_up
 
-DeviceFactory = Callable[[Config, int], Devices]
+# A factory of (configuration, devices) contexts: the wire-level simulators by default.
+RigFactory = Callable[[Config, int], Any]
 
 
 @dataclass
@@ -90,7 +91,14 @@ class Reporter:
         sys.stderr.flush()
 
 
-async def _run_phase(daemon: Daemon, seconds: float, label: str, rep: Reporter) -> Any:
+async def _run_phase(make_rig: RigFactory, cfg: Config, seed: int, options: RunOptions,
+                     seconds: float, label: str, rep: Reporter) -> Any:
+    async with make_rig(cfg, seed) as (real_cfg, devices):
+        daemon = Daemon(real_cfg, devices, options)
+        return await _watch(daemon, seconds, label, rep)
+
+
+async def _watch(daemon: Daemon, seconds: float, label: str, rep: Reporter) -> Any:
     task = asyncio.create_task(daemon.run())
     t0 = time.perf_counter()
     while not task.done():
@@ -105,7 +113,7 @@ async def _run_phase(daemon: Daemon, seconds: float, label: str, rep: Reporter) 
     return summary
 
 
-def run_demo(cfg: Config, out: Path, make_devices: DeviceFactory, *, record_s: float = 120.0,
+def run_demo(cfg: Config, out: Path, make_rig: RigFactory, *, record_s: float = 120.0,
              deploy_s: float = 60.0, minutes: float = 45.0, seed: int = 0,
              progress: bool = True, plots: bool = True) -> DemoResult:
     out.mkdir(parents=True, exist_ok=True)
@@ -121,9 +129,10 @@ def run_demo(cfg: Config, out: Path, make_devices: DeviceFactory, *, record_s: f
     rep.phase(f"Phase I: recording a {record_s:g} s demonstration by the virtual person "
               "(elbow by EMG, wrist and hand teleoperated)")
     t = time.perf_counter()
-    d1 = Daemon(cfg, make_devices(cfg, seed), RunOptions(mode=Mode.RECORD, duration_s=record_s,
-                                                         record_dir=rec1))
-    asyncio.run(_run_phase(d1, record_s, "recording", rep))
+    asyncio.run(_run_phase(make_rig, cfg, seed, RunOptions(mode=Mode.RECORD,
+                                                           duration_s=record_s,
+                                                           record_dir=rec1),
+                           record_s, "recording", rep))
     times.record_s = time.perf_counter() - t
     limits = {j: cfg.joint_limits(j) for j in setup.joints}
     demo, export = demonstration_from_recording(rec1, setup.joints, tick_s=setup.tick_s,
@@ -151,10 +160,9 @@ def run_demo(cfg: Config, out: Path, make_devices: DeviceFactory, *, record_s: f
     rep.phase(f"Phase III: deploying the learned policy for {deploy_s:g} s while the person "
               "moves afresh")
     t = time.perf_counter()
-    d3 = Daemon(cfg, make_devices(cfg, seed + 1),
-                RunOptions(mode=Mode.DEPLOY, duration_s=deploy_s, record_dir=rec3,
-                           weights=weights))
-    asyncio.run(_run_phase(d3, deploy_s, "deploying", rep))
+    asyncio.run(_run_phase(make_rig, cfg, seed + 1,
+                           RunOptions(mode=Mode.DEPLOY, duration_s=deploy_s, record_dir=rec3,
+                                      weights=weights), deploy_s, "deploying", rep))
     times.deploy_s = time.perf_counter() - t
     test, _ = demonstration_from_recording(rec3, setup.joints, tick_s=setup.tick_s,
                                            limits=limits)

@@ -138,9 +138,13 @@ def state_dir(cfg: Config) -> Path:
 
 def _normalisation(cfg: Config, n_channels: int) -> EmgNormalisation:
     if cfg.emg.calibration:
-        raise StartupError(f"emg.calibration: per-channel calibration files come with "
-                           f"`bento-lfd calibrate emg`, not built yet; remove the key to use "
-                           f"emg.rest/emg.mvc ({cfg.emg.calibration})")
+        from policy.emg_calibration import CalibrationError, load_calibration
+
+        try:
+            return load_calibration(cfg.emg.calibration, n_channels=n_channels,
+                                    tau=cfg.emg.tau).normalisation
+        except CalibrationError as exc:
+            raise StartupError(f"emg.calibration: {exc}") from None
     return EmgNormalisation.uniform(n_channels, cfg.emg.rest, cfg.emg.mvc)
 
 

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from daemon.cli import _bento_arm
 from daemon.config import from_mapping
 from daemon.controller import Mode
+from daemon.devices import bento_arm as _bento_arm
 from daemon.recorder import read_session
 from daemon.runtime import Daemon, Devices, RunOptions
 from daemon.synthetic import person_for
@@ -136,7 +136,7 @@ async def test_record_mode_through_the_servo_bus_and_the_glove_on_ptys(tmp_path:
     the same virtual person as the (in-process) EMG, from one shared start time."""
     import time
 
-    from daemon.cli import _cyberglove
+    from daemon.devices import cyberglove as _cyberglove
     from drivers.sim.glove_sim import GloveSimulator
 
     sim = ServoBusSimulator(1, return_delay_us=0)

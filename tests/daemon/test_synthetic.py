@@ -156,6 +156,6 @@ def test_bad_arguments() -> None:
         CFG.policy, joints=["shoulder"]))
     with pytest.raises(ValueError, match="shoulder"):
         generate_demonstration(shoulder, 1.0, seed=0)
-    bad_fingers = from_mapping({"targets": {"finger_sensors": [18]}})
+    # A finger sensor the glove does not have is refused by the configuration itself.
     with pytest.raises(ValueError, match="finger_sensors"):
-        generate_demonstration(bad_fingers, 1.0, seed=0)
+        from_mapping({"targets": {"finger_sensors": [18]}})
