@@ -440,8 +440,9 @@ class Daemon:
             velocities = r.velocities if r is not None else self._velocities
             # A mode switch's tick holds every joint: stop, switch, resume on the next tick.
             c0 = time.perf_counter()
+            faulted = self.latch.faulted  # what the gate sees is what the recording says
             out = self.controller.tick(now, positions, velocities, arm_age, self.inputs,
-                                       self.latch.faulted, hold=switched)
+                                       faulted, hold=switched)
             self.control_time.add(time.perf_counter() - c0)
             cmd = np.asarray(out.gate.out)
             if arm_io and self.health["arm"].connected:
@@ -455,7 +456,7 @@ class Daemon:
             self._last_out = cmd
             np.maximum(self._max_cmd, np.abs(cmd), out=self._max_cmd)
             if self.recorder is not None:
-                self._record_tick(info, now, positions, velocities, arm_age, out)
+                self._record_tick(info, now, positions, velocities, arm_age, out, faulted)
             sched.done()
             # systemd's watchdog is fed from the control loop itself, so a hung loop is
             # noticed and the service restarted.
@@ -503,14 +504,14 @@ class Daemon:
                 self.latch.condition_cleared(f["source"], f["kind"])
 
     def _record_tick(self, info: Any, now: float, positions: np.ndarray,
-                     velocities: np.ndarray, arm_age: float, out: Any) -> None:
+                     velocities: np.ndarray, arm_age: float, out: Any, faulted: bool) -> None:
         row = self._tick_row
         c = self.controller
         row["t"] = self._rel(now)
         row["index"] = info.index
         row["lateness_s"] = info.lateness_s
         row["mode"] = MODE_CODE[c.mode]
-        row["faulted"] = self.latch.faulted
+        row["faulted"] = faulted
         row["arm_age_s"] = arm_age
         row["emg_age_s"] = out.emg_age_s
         row["emg_diff"] = self.inputs.emg_diff
