@@ -98,6 +98,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from drivers.cyberglove.protocol import SENSORS_18, SENSORS_22
+
 __all__ = [
     "GLOVE_18",
     "GLOVE_22",
@@ -115,20 +117,9 @@ __all__ = [
 MUSCLES = ("biceps", "triceps")
 MAX_TIME_S = 1e7  # ~4 months: bounds the cached curl schedule (~3e6 cycles at most)
 
-#: CyberGlove sensor names in record order (see reference/trigno-and-cyberglove.md §B.4).
-GLOVE_18 = (
-    "thumb_roll", "thumb_mcp", "thumb_ip", "thumb_abduction",
-    "index_mcp", "index_pip", "middle_mcp", "middle_pip", "middle_index_abduction",
-    "ring_mcp", "ring_pip", "ring_middle_abduction", "pinky_mcp", "pinky_pip",
-    "pinky_ring_abduction", "palm_arch", "wrist_pitch", "wrist_yaw",
-)
-GLOVE_22 = (
-    "thumb_roll", "thumb_mcp", "thumb_ip", "thumb_abduction",
-    "index_mcp", "index_pip", "index_dip", "middle_mcp", "middle_pip", "middle_dip",
-    "middle_index_abduction", "ring_mcp", "ring_pip", "ring_dip", "ring_middle_abduction",
-    "pinky_mcp", "pinky_pip", "pinky_dip", "pinky_ring_abduction", "palm_arch",
-    "wrist_pitch", "wrist_yaw",
-)
+#: CyberGlove sensor names in record order: the codec's tables (reference §B.4).
+GLOVE_18 = SENSORS_18
+GLOVE_22 = SENSORS_22
 
 # Open and closed angle [rad] of each hand sensor of GLOVE_22 except the wrist (DIPs follow
 # PIPs); abductions and the thumb roll move less and in the opposite sense.
