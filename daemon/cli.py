@@ -180,11 +180,30 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _simulate_can_arm(cfg: Config) -> int:
+    from daemon.devices import can_drive_specs
+    from drivers.sim import can_drives
+
+    a = cfg.arm
+    if a.can_interface == "virtual":
+        raise UsageError("simulate arm: [arm] can_interface = \"virtual\" reaches only its own "
+                         "process; serve the drives on a vcan interface with can_interface = "
+                         "\"socketcan\" (e.g. can_channel = \"vcan0\" after `ip link add dev "
+                         "vcan0 type vcan && ip link set vcan0 up`)")
+    argv = ["--interface", a.can_interface, "--channel", a.can_channel]
+    for spec in can_drive_specs(cfg):
+        argv += ["--node", f"{spec.node}:{spec.position}:{spec.min_position}:"
+                           f"{spec.max_position}:{spec.max_velocity}"]
+    return can_drives.main(argv)
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
     if args.what == "arm":
         from drivers.sim import servo_bus
 
         cfg = _config(args)
+        if cfg.arm.driver == "canopen":
+            return _simulate_can_arm(cfg)
         argv = ["--protocol", str(cfg.arm.protocol), "--baud", str(cfg.arm.baud)]
         if args.link:
             argv += ["--link", args.link]
@@ -211,6 +230,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
                 "--biceps", ",".join(map(str, e.biceps)),
                 "--triceps", ",".join(map(str, e.triceps))]
         return trigno_server.main(argv)
+    if args.what == "all":
+        from daemon import simulate_all
+
+        return simulate_all.main(_config(args), seed=args.seed, config_out=args.config_out,
+                                 link_dir=args.link_dir, emg_ports=args.emg_ports)
     if args.what != "demonstration":
         return _not_built(f"simulate {args.what}")
     from daemon.synthetic import generate_demonstration
@@ -374,6 +398,20 @@ def cmd_probe(args: argparse.Namespace) -> int:
             servos = [{"error": str(exc)}]
         report["arm"] = {"driver": "dynamixel", "port": a.port, "baud": a.baud,
                          "protocol": a.protocol, "servos": servos}
+    elif cfg.arm.driver == "canopen":
+        from drivers.canopen.driver import probe as probe_can
+
+        a = cfg.arm
+        nodes = [a.joints.get(n).id for n in a.joints.names()]
+        try:
+            report["arm"] = {"driver": "canopen", **asyncio.run(probe_can(
+                a.can_interface, a.can_channel, nodes,
+                bitrate=a.can_bitrate if a.can_interface != "socketcan" else None,
+                sdo_timeout_s=a.sdo_timeout_s))}
+        except Exception as exc:  # a probe reports, it does not crash
+            report["arm"] = {"driver": "canopen", "channel": a.can_channel, "error": str(exc)}
+        for entry, name in zip(report["arm"].get("nodes", []), a.joints.names(), strict=False):
+            entry["joint"] = name
     else:
         report["arm"] = {"driver": cfg.arm.driver, "note": "simulated in process"}
     if cfg.glove.driver == "cyberglove":
@@ -405,9 +443,10 @@ def cmd_probe(args: argparse.Namespace) -> int:
     for dev, info in report.items():
         print(f"{dev}: driver {info['driver']}" + (f" ({info['note']})" if "note" in info
                                                    else ""))
-        for s in info.get("servos", []):
+        for s in info.get("servos", []) + info.get("nodes", []):
             print("  " + ", ".join(f"{k} {v}" for k, v in s.items()))
-        extra = {k: v for k, v in info.items() if k not in ("driver", "note", "servos")}
+        extra = {k: v for k, v in info.items()
+                 if k not in ("driver", "note", "servos", "nodes")}
         if extra:
             print("  " + ", ".join(f"{k} {v}" for k, v in extra.items()))
     return EXIT_OK
@@ -567,6 +606,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--link", metavar="PATH", help="arm: also serve the pty under this path "
                    "(a symlink that survives a simulated unplug)")
+    s.add_argument("--config-out", metavar="FILE", help="all: write the configuration that "
+                   "points `bento-lfd run` at the simulators, once they are all up (removed "
+                   "when they stop)")
+    s.add_argument("--link-dir", metavar="DIR", help="all: also serve the ptys as DIR/arm and "
+                   "DIR/glove")
+    s.add_argument("--emg-ports", choices=["ephemeral", "config"], default="ephemeral",
+                   help="all: the Trigno server listens on ephemeral ports (default; the "
+                   "SDK's fixed 50040/50043/50044 are often taken) or on the configuration's "
+                   "[emg] ports; --config-out carries the real ports either way")
     s.set_defaults(func=cmd_simulate)
 
     s = sub.add_parser("calibrate", help="guided EMG or glove calibration")

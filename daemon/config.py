@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, get_args, get_origin, get_type_hints
@@ -119,6 +119,10 @@ class JointConfig:
     max_velocity: float = opt(2.0, "this joint's velocity limit (the gate uses the smaller "
                               "of this and [safety] max_velocity)", "rad/s", _positive)
     direction: int = opt(1, "+1, or -1 for a servo mounted reversed", "", _one_of(1, -1))
+    counts_per_rad: float = opt(4096.0 / (2.0 * math.pi), "CANopen drives: position counts "
+                                "per joint radian (encoder counts x gear ratio / 2 pi); the "
+                                "drive's velocity unit must be counts/s", "1/rad", _positive)
+    zero_rad: float = opt(0.0, "CANopen drives: the joint angle at position count 0", "rad")
 
 
 def _joint(servo_id: int, lo_ticks: int, hi_ticks: int, direction: int = 1) -> Any:
@@ -162,6 +166,31 @@ class ArmConfig:
                                        _positive)
     temperature_error_c: float = opt(80.0, "servo temperature that latches a fault and stops "
                                      "motion", "degC", _positive)
+    can_interface: str = opt("socketcan", "CANopen: python-can interface: socketcan (a "
+                             "CAN adapter, or a vcan for simulated drives) or virtual (drives "
+                             "simulated in the same process)", "",
+                             _one_of("socketcan", "virtual"))
+    can_channel: str = opt("can0", "CANopen: bus channel (network interface, or the "
+                           "simulator's channel name)", "", _non_empty)
+    can_bitrate: int = opt(1_000_000, "CANopen: bit rate, for interfaces that set it (a "
+                           "socketcan link's rate is set with `ip link`)", "bit/s", _positive)
+    controller_node_id: int = opt(127, "CANopen: the node id of this controller's own "
+                                  "heartbeat, which the drives watch", "", _positive)
+    heartbeat_period_s: float = opt(0.02, "CANopen: each drive's heartbeat period (written "
+                                    "to its object 0x1017)", "s", _positive)
+    heartbeat_timeout_s: float = opt(0.1, "CANopen: a drive silent for this long is a fault "
+                                     "that stops motion", "s", _positive)
+    drive_watchdog_s: float = opt(0.2, "CANopen: drives fault and stop by themselves when "
+                                  "the controller's heartbeat (sent every tick) is missing "
+                                  "this long (object 0x1016)", "s", _positive)
+    pdo_timeout_s: float = opt(0.01, "CANopen: wait for each tick's position/velocity PDOs "
+                               "after the SYNC", "s", _positive)
+    sdo_timeout_s: float = opt(0.1, "CANopen: wait for each configuration (SDO) reply", "s",
+                               _positive)
+    acceleration: float = opt(20.0, "CANopen: profile acceleration and deceleration of "
+                              "every joint", "rad/s^2", _positive)
+    quick_stop_deceleration: float = opt(40.0, "CANopen: deceleration of a quick stop",
+                                         "rad/s^2", _positive)
     joints: JointsConfig = field(default_factory=JointsConfig,
                                  metadata={"doc": "per-joint tables", "unit": "", "check": None})
 
@@ -387,6 +416,32 @@ def _validate(cfg: Config) -> None:
         if ids.count(cfg.arm.joints.get(name).id) > 1:
             raise ConfigError(f"arm.joints.{name}.id: {cfg.arm.joints.get(name).id} is used "
                               f"by more than one joint")
+    a = cfg.arm
+    if a.driver == "canopen":
+        for name in a.joints.names():
+            node = a.joints.get(name).id
+            if not 1 <= node <= 127:
+                raise ConfigError(f"arm.joints.{name}.id: a CANopen node id is 1..127, "
+                                  f"got {node}")
+            if node == a.controller_node_id:
+                raise ConfigError(f"arm.controller_node_id: {node} is also the node id of "
+                                  f"arm.joints.{name}")
+        if not 1 <= a.controller_node_id <= 127:
+            raise ConfigError(f"arm.controller_node_id: a CANopen node id is 1..127, got "
+                              f"{a.controller_node_id}")
+        if a.heartbeat_timeout_s <= a.heartbeat_period_s:
+            raise ConfigError(f"arm.heartbeat_timeout_s: must be longer than "
+                              f"heartbeat_period_s ({a.heartbeat_period_s}), got "
+                              f"{a.heartbeat_timeout_s}")
+        if a.drive_watchdog_s <= 2 * d.tick_s:
+            raise ConfigError(f"arm.drive_watchdog_s: must be longer than two ticks "
+                              f"({2 * d.tick_s} s: the controller's heartbeat goes out once "
+                              f"a tick), got {a.drive_watchdog_s}")
+        for attr in ("heartbeat_period_s", "drive_watchdog_s"):
+            v = getattr(a, attr)
+            if v > 65.535:
+                raise ConfigError(f"arm.{attr}: at most 65.535 s (a 16-bit ms object), "
+                                  f"got {v}")
     p = cfg.policy
     seen: set[str] = set()
     for i, name in enumerate(p.joints):
@@ -479,8 +534,9 @@ def to_mapping(cfg: Config) -> dict[str, Any]:
     return conv(cfg)
 
 
-def schema_rows() -> list[tuple[str, str, str, str, str]]:
-    """(key, type, default, unit, doc) for every key, in file order; feeds the README table."""
+def schema_rows(cfg: Config | None = None) -> list[tuple[str, str, str, str, str]]:
+    """(key, type, value, unit, doc) for every key, in file order; the value is `cfg`'s
+    (default: the embedded default, which feeds the README table), as TOML."""
     rows: list[tuple[str, str, str, str, str]] = []
 
     def walk(cls: type, obj: Any, prefix: str) -> None:
@@ -497,15 +553,28 @@ def schema_rows() -> list[tuple[str, str, str, str, str]]:
             rows.append((key, _type_name(tp).split(" ", 1)[1], _toml_value(value),
                          f.metadata.get("unit", ""), f.metadata.get("doc", "")))
 
-    walk(Config, Config(), "")
+    walk(Config, cfg if cfg is not None else Config(), "")
     return rows
+
+
+def _toml_string(v: str) -> str:
+    # A TOML basic string: backslash, quote and control characters must be escaped.
+    out = []
+    for ch in v:
+        if ch in ('"', "\\"):
+            out.append("\\" + ch)
+        elif ord(ch) < 0x20 or ord(ch) == 0x7F:
+            out.append(f"\\u{ord(ch):04X}")
+        else:
+            out.append(ch)
+    return '"' + "".join(out) + '"'
 
 
 def _toml_value(v: Any) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        return _toml_string(v)
     if isinstance(v, list):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     return repr(v)
@@ -519,21 +588,32 @@ def markdown_table() -> str:
     return "\n".join(lines)
 
 
+def dump_toml(cfg: Config, header: Sequence[str] = ()) -> str:
+    """Every key of `cfg` as a TOML file, each with its meaning and unit as a comment;
+    `load()` reads it back to an equal `Config`. `header` lines become leading comments."""
+    lines = [f"# {h}" if h else "#" for h in header]
+    if lines:
+        lines.append("")
+    # One block per table, in the order tables first appear: a table whose keys were split
+    # around a sub-table would otherwise be declared twice, which TOML forbids.
+    tables: dict[str, list[str]] = {}
+    for key, _tp, value, unit, doc in schema_rows(cfg):
+        table, name = key.rsplit(".", 1)
+        tables.setdefault(table, []).append(f"{name} = {value}  # {doc}"
+                                            + (f" [{unit}]" if unit else ""))
+    for i, (table, entries) in enumerate(tables.items()):
+        if i:
+            lines.append("")
+        lines += [f"[{table}]", *entries]
+    return "\n".join(lines) + "\n"
+
+
 def render_toml() -> str:
     """`config.toml` as shipped: every key at its default, with its meaning and unit."""
-    lines = ["# bento-lfd configuration: the embedded default (simulated devices).",
-             "# Every key with its unit and meaning is listed in README.md (Configuration).",
-             "# A file passed with --config is laid over these defaults table by table.", ""]
-    current = None
-    for key, _tp, default, unit, doc in schema_rows():
-        table, name = key.rsplit(".", 1)
-        if table != current:
-            if current is not None:
-                lines.append("")
-            lines.append(f"[{table}]")
-            current = table
-        lines.append(f"{name} = {default}  # {doc}" + (f" [{unit}]" if unit else ""))
-    return "\n".join(lines) + "\n"
+    return dump_toml(Config(), [
+        "bento-lfd configuration: the embedded default (simulated devices).",
+        "Every key with its unit and meaning is listed in README.md (Configuration).",
+        "A file passed with --config is laid over these defaults table by table."])
 
 
 def _write_docs(root: Path) -> None:

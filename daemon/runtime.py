@@ -121,6 +121,7 @@ class RunSummary:
                 "compute_ms": t.get("compute_ms", {}),
                 "emg_to_command_ms": t.get("emg_to_command", {}),
                 "control_ms": t.get("control", {}),
+                "histogram": t.get("histogram", {}),
                 "faults": self.faults, "max_abs_command": self.max_abs_command,
                 "learning_updates": self.learning_updates,
                 "weights_saved": self.weights_saved, "recording": self.recording,

@@ -90,6 +90,7 @@ the robot targets sweep about π−0.7…π+0.8 (wrist_flex), π−0.75…π+0.7
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import threading
 from collections.abc import Sequence
@@ -158,25 +159,52 @@ def _mix(x: np.ndarray) -> np.ndarray:
     return x ^ (x >> np.uint64(31))
 
 
-def _key(seed: int, stream: int) -> np.ndarray:
+@functools.lru_cache(maxsize=1024)
+def _key(seed: int, stream: int) -> np.uint64:
+    # Cached: the simulators hash the same few (seed, stream) pairs thousands of times a
+    # second, and this is most of a small array's hashing cost.
     s = np.array([seed & _U64], dtype=np.uint64)
-    return _mix(_mix(s) ^ (np.array([stream & _U64], dtype=np.uint64) * _GOLDEN))
+    return _mix(_mix(s) ^ (np.array([stream & _U64], dtype=np.uint64) * _GOLDEN))[0]
+
+
+def _uniform_bits(keys: np.ndarray | np.uint64, flat: np.ndarray) -> np.ndarray:
+    # keys broadcasts against flat (uint64 views of the indices); same arithmetic for one
+    # stream or a row of streams, so both give identical values.
+    h = _mix(_mix(flat ^ keys) + _GOLDEN)
+    return (h >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)
+
+
+def _flat_index(index: np.ndarray | int) -> tuple[np.ndarray, tuple[int, ...]]:
+    idx = np.asarray(index)
+    return np.atleast_1d(idx).astype(np.int64, copy=False).ravel().view(np.uint64), idx.shape
 
 
 def hashed_uniform(seed: int, stream: int, index: np.ndarray | int) -> np.ndarray:
     """Uniform [0, 1) values that depend only on (seed, stream, index) (uint64 index)."""
-    idx = np.asarray(index)
-    flat = np.atleast_1d(idx).astype(np.int64, copy=False).ravel().view(np.uint64)
-    h = _mix(_mix(flat ^ _key(seed, stream)) + _GOLDEN)
-    return ((h >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)).reshape(
-        idx.shape)
+    flat, shape = _flat_index(index)
+    return _uniform_bits(_key(seed, stream), flat).reshape(shape)
+
+
+def _box_muller(u1: np.ndarray, u2: np.ndarray) -> np.ndarray:
+    return np.sqrt(-2.0 * np.log1p(-u1)) * np.cos(2.0 * math.pi * u2)
 
 
 def hashed_normal(seed: int, stream: int, index: np.ndarray | int) -> np.ndarray:
     """Standard normal values that depend only on (seed, stream, index) (Box–Muller)."""
-    u1 = hashed_uniform(seed, stream, index)
-    u2 = hashed_uniform(seed, stream + 0x5EED0000, index)
-    return np.sqrt(-2.0 * np.log1p(-u1)) * np.cos(2.0 * math.pi * u2)
+    return _box_muller(hashed_uniform(seed, stream, index),
+                       hashed_uniform(seed, stream + 0x5EED0000, index))
+
+
+def hashed_normal_streams(seed: int, streams: Sequence[int],
+                          index: np.ndarray | int) -> np.ndarray:
+    """``hashed_normal`` for several streams at once: shape ``index.shape + (len(streams),)``,
+    column c equal to ``hashed_normal(seed, streams[c], index)`` bit for bit."""
+    flat, shape = _flat_index(index)
+    k1 = np.array([_key(seed, s) for s in streams], dtype=np.uint64)
+    k2 = np.array([_key(seed, s + 0x5EED0000) for s in streams], dtype=np.uint64)
+    z = _box_muller(_uniform_bits(k1[None, :], flat[:, None]),
+                    _uniform_bits(k2[None, :], flat[:, None]))
+    return z.reshape((*shape, len(streams)))
 
 
 def _time_key(t: np.ndarray) -> np.ndarray:
@@ -320,6 +348,7 @@ class VirtualPerson:
         self._drift_ph = 2 * math.pi * c[28:36].reshape(2, 4)
         # per-finger drift phase (22 sensors) so the hand sensors do not move in lockstep
         self._finger_drift_ph = 2 * math.pi * c[36:58]
+        self._gains: dict[int, float] = {}
         self._lock = threading.Lock()
         self._schedule = self._build_schedule(self._CHUNK)
 
@@ -330,8 +359,11 @@ class VirtualPerson:
 
     def sensor_gain(self, slot: int) -> float:
         """The gain of the sensor in ``slot`` (fixed per seed and slot)."""
-        u = hashed_uniform(self.seed, _S_GAIN + int(slot), np.zeros(1, np.int64))[0]
-        return float(_between(np.asarray(u), self.params.sensor_gain))
+        gain = self._gains.get(slot)
+        if gain is None:
+            u = hashed_uniform(self.seed, _S_GAIN + int(slot), np.zeros(1, np.int64))[0]
+            gain = self._gains[slot] = float(_between(np.asarray(u), self.params.sensor_gain))
+        return gain
 
     # -- curl schedule ---------------------------------------------------------------------
 
@@ -466,10 +498,9 @@ class VirtualPerson:
         sens = self._check_sensors(sensors)
         ta = np.asarray(t, dtype=np.float64)
         key = _time_key(ta.ravel())
-        out = np.empty((key.size, len(sens)))
-        for c, (slot, _) in enumerate(sens):
-            out[:, c] = self.sensor_gain(slot) * hashed_normal(self.seed, _S_NOISE + 2 * slot,
-                                                               key)
+        gains = np.array([self.sensor_gain(slot) for slot, _ in sens])
+        out = gains * hashed_normal_streams(self.seed, [_S_NOISE + 2 * slot for slot, _ in sens],
+                                            key)
         return out.reshape((*ta.shape, len(sens)))
 
     def emg_volts(self, activation: Activation, noise: np.ndarray,

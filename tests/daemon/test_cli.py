@@ -63,12 +63,6 @@ def test_console_script_train_has_no_progress_bar_when_piped(files: dict) -> Non
     assert "\r" not in r.stderr and "real time" in r.stdout
 
 
-@pytest.mark.parametrize("cmd", [["simulate", "all"]])
-def test_unbuilt_subcommands_say_so(cmd: list[str], capsys: pytest.CaptureFixture) -> None:
-    assert main(cmd) == 2
-    assert "not built yet" in capsys.readouterr().err
-
-
 def test_usage_errors_exit_2(capsys: pytest.CaptureFixture) -> None:
     assert main([]) == 2
     assert main(["train"]) == 2
