@@ -333,7 +333,80 @@ def _dtype_from_manifest(where: str, entry: Any) -> np.dtype:
 # writing
 
 
-class Stream:
+class _AppendFile:
+    """What a stream and the event log share: a bounded buffer's counters and the writer
+    thread's append, cut-back-on-failure and fsync of one append-only file.
+
+    ``_size``, ``_dirty`` and ``_synced_at`` belong to the writer thread (under the recorder's
+    I/O lock); the counters are guarded by ``_lock``.
+    """
+
+    def __init__(self, path: Path, fd: int, max_rows: int) -> None:
+        self.path = path
+        self.max_buffered_rows = max_rows
+        self._fd = fd
+        self._lock = threading.Lock()  # buffer and counters only; never held during I/O
+        self._appended = 0
+        self._dropped = 0
+        self._written = 0
+        self._size = 0  # file length up to the last complete append
+        self._dirty = False  # written since the last successful fsync
+        self._synced_at = time.monotonic()
+        self._closed = False
+
+    def _requeue(self, unwritten: Any) -> None:
+        """Put what a failed append held back in front of the buffer, within the bound."""
+        raise NotImplementedError
+
+    def _buffered_rows(self) -> int:  # holds self._lock
+        raise NotImplementedError
+
+    def _extra_stats(self) -> dict[str, Any]:  # holds self._lock
+        return {}
+
+    def _append(self, blob: bytes, rows: int, unwritten: Any) -> None:
+        """Append ``blob`` (``rows`` rows); on failure requeue ``unwritten`` and re-raise."""
+        try:
+            _append_bytes(self._fd, blob)
+        except OSError:
+            # Cut the partial write back off so the file stays a clean sequence; the reader
+            # would resynchronise past it anyway if this fails too.
+            try:
+                os.ftruncate(self._fd, self._size)
+            except OSError:
+                # The partial write stays, so a later cut-back must not reach below it into
+                # good (already fsynced) data: learn where the file really ends now.
+                with contextlib.suppress(OSError):
+                    self._size = os.fstat(self._fd).st_size
+            self._requeue(unwritten)
+            raise
+        self._size += len(blob)
+        self._dirty = True
+        with self._lock:
+            self._written += rows
+
+    def _sync(self, cycle_start: float) -> None:
+        """End of a cycle: fsync whatever is written but not yet durable."""
+        if self._dirty:
+            os.fsync(self._fd)
+            self._dirty = False
+        self._synced_at = cycle_start
+
+    def _stats(self, now: float) -> dict[str, Any]:
+        with self._lock:
+            return {
+                "rows_appended": self._appended,
+                "rows_written": self._written,
+                "rows_dropped": self._dropped,
+                "rows_buffered": self._buffered_rows(),
+                "max_buffered_rows": self.max_buffered_rows,
+                "bytes": self._size,
+                **self._extra_stats(),
+                "last_flush_age_s": max(0.0, now - self._synced_at),
+            }
+
+
+class Stream(_AppendFile):
     """One recorded stream: a fixed record layout and a bounded in-memory buffer.
 
     Made by :meth:`Recorder.stream`. :meth:`append` is safe to call from the event loop.
@@ -341,27 +414,17 @@ class Stream:
 
     def __init__(self, name: str, dtype: np.dtype, path: Path, fd: int, rate_hint_hz: float,
                  max_rows: int, described: list[list[Any]]) -> None:
+        super().__init__(path, fd, max_rows)
         self.name = name
         self.dtype = dtype
-        self.path = path
         self.rate_hint_hz = rate_hint_hz
-        self.max_buffered_rows = max_rows
         self._described = described
         self._layout = [(n, dtype[n].shape, math.prod(dtype[n].shape)) for n in dtype.names]
         self.width = sum(size for _, _, size in self._layout)
-        self._fd = fd
-        self._lock = threading.Lock()  # buffer and counters only; never held during I/O
         self._pending: collections.deque[np.ndarray] = collections.deque()
         self._buffered = 0
-        self._appended = 0
-        self._dropped = 0
         self._dropped_reported = 0
-        self._written = 0
         self._chunks = 0
-        self._size = 0  # file length up to the last complete chunk
-        self._dirty = False  # written since the last successful fsync
-        self._synced_at = time.monotonic()
-        self._closed = False
         self._warned_closed = False
 
     @property
@@ -506,56 +569,23 @@ class Stream:
             per = max(1, MAX_CHUNK_BYTES // self.dtype.itemsize)
             for start in range(0, len(data), per):
                 piece = data[start:start + per]
-                blob = encode_chunk(piece)
-                try:
-                    _append_bytes(self._fd, blob)
-                except OSError:
-                    # Cut the partial chunk back off so the file stays a clean sequence; the
-                    # reader would resynchronise past it anyway if this fails too.
-                    with contextlib.suppress(OSError):
-                        os.ftruncate(self._fd, self._size)
-                    self._requeue(data[start:])
-                    raise
-                self._size += len(blob)
+                self._append(encode_chunk(piece), len(piece), data[start:])
                 self._chunks += 1
-                self._dirty = True
-                with self._lock:
-                    self._written += len(piece)
-        if self._dirty:
-            os.fsync(self._fd)
-            self._dirty = False
-        self._synced_at = cycle_start
+        self._sync(cycle_start)
 
-    def _stats(self, now: float) -> dict[str, Any]:
-        with self._lock:
-            return {
-                "rows_appended": self._appended,
-                "rows_written": self._written,
-                "rows_dropped": self._dropped,
-                "rows_buffered": self._buffered,
-                "max_buffered_rows": self.max_buffered_rows,
-                "bytes": self._size,
-                "chunks": self._chunks,
-                "last_flush_age_s": max(0.0, now - self._synced_at),
-            }
+    def _buffered_rows(self) -> int:  # holds self._lock
+        return self._buffered
+
+    def _extra_stats(self) -> dict[str, Any]:  # holds self._lock
+        return {"chunks": self._chunks}
 
 
-class _EventLog:
+class _EventLog(_AppendFile):
     """The buffered events.jsonl writer (same discipline as Stream, lines instead of rows)."""
 
     def __init__(self, path: Path, fd: int, max_events: int) -> None:
-        self.path = path
-        self._fd = fd
-        self.max_events = max_events
-        self._lock = threading.Lock()
+        super().__init__(path, fd, max_events)
         self._pending: collections.deque[bytes] = collections.deque()
-        self._appended = 0
-        self._dropped = 0
-        self._written = 0
-        self._size = 0
-        self._dirty = False
-        self._synced_at = time.monotonic()
-        self._closed = False
 
     def add(self, line: bytes, internal: bool = False) -> None:
         with self._lock:
@@ -564,7 +594,7 @@ class _EventLog:
                 self._dropped += 1
                 return
             self._pending.append(line)
-            if len(self._pending) > self.max_events:
+            if len(self._pending) > self.max_buffered_rows:
                 self._pending.popleft()
                 self._dropped += 1
 
@@ -573,38 +603,19 @@ class _EventLog:
             lines = list(self._pending)
             self._pending.clear()
         if lines:
-            blob = b"".join(lines)
-            try:
-                _append_bytes(self._fd, blob)
-            except OSError:
-                with contextlib.suppress(OSError):
-                    os.ftruncate(self._fd, self._size)
-                with self._lock:
-                    self._pending.extendleft(reversed(lines))
-                    while len(self._pending) > self.max_events:
-                        self._pending.popleft()
-                        self._dropped += 1
-                raise
-            self._size += len(blob)
-            self._dirty = True
-            with self._lock:
-                self._written += len(lines)
-        if self._dirty:
-            os.fsync(self._fd)
-            self._dirty = False
-        self._synced_at = cycle_start
+            self._append(b"".join(lines), len(lines), lines)
+        self._sync(cycle_start)
 
-    def _stats(self, now: float) -> dict[str, Any]:
+    def _requeue(self, lines: list[bytes]) -> None:
+        """Put lines whose write failed back in front, still within the bound."""
         with self._lock:
-            return {
-                "rows_appended": self._appended,
-                "rows_written": self._written,
-                "rows_dropped": self._dropped,
-                "rows_buffered": len(self._pending),
-                "max_buffered_rows": self.max_events,
-                "bytes": self._size,
-                "last_flush_age_s": max(0.0, now - self._synced_at),
-            }
+            self._pending.extendleft(reversed(lines))
+            while len(self._pending) > self.max_buffered_rows:
+                self._pending.popleft()
+                self._dropped += 1
+
+    def _buffered_rows(self) -> int:  # holds self._lock
+        return len(self._pending)
 
 
 class Recorder:

@@ -3,7 +3,6 @@ status client, and a recording that survives SIGKILL."""
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import shutil
@@ -11,6 +10,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -23,31 +23,39 @@ BIN = shutil.which("bento-lfd") or str(Path(sys.executable).with_name("bento-lfd
 
 
 class Notify:
-    """A NOTIFY_SOCKET the daemon reports to, as systemd's would be."""
+    """A NOTIFY_SOCKET the daemon reports to, as systemd's would be: read continuously, as
+    systemd does (a datagram queue holds only ``net.unix.max_dgram_qlen`` messages, 10 on
+    some machines, and the daemon's sends are non-blocking: a full queue drops them)."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self.sock.bind(str(path))
-        self.sock.settimeout(0.2)
+        self.sock.settimeout(0.05)
         self.messages: list[str] = []
+        self._closed = threading.Event()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        while not self._closed.is_set():
+            try:
+                self.messages.append(self.sock.recv(4096).decode())
+            except TimeoutError:
+                continue
+            except OSError:
+                return
 
     def wait_for(self, text: str, timeout: float = 60.0) -> None:
         end = time.monotonic() + timeout
         while time.monotonic() < end:
-            if any(text in m for m in self.messages):
+            if any(text in m for m in list(self.messages)):
                 return
-            with contextlib.suppress(TimeoutError):
-                self.messages.append(self.sock.recv(4096).decode())
+            time.sleep(0.02)
         raise AssertionError(f"{text!r} never arrived; got {self.messages}")
 
     def drain(self) -> None:
-        self.sock.settimeout(0.05)
-        try:
-            while True:
-                self.messages.append(self.sock.recv(4096).decode())
-        except (TimeoutError, OSError):
-            pass
+        time.sleep(0.1)  # the reader thread takes whatever is still queued
 
 
 def start(tmp_path: Path, *args: str) -> tuple[subprocess.Popen, Notify, Path]:

@@ -500,6 +500,48 @@ def test_write_errors_are_retried_without_loss(tmp_path: Path,
     np.testing.assert_array_equal(sess.streams["tick"], _tick_rows(0, 100))
 
 
+def test_a_failed_cut_back_never_truncates_good_data(tmp_path: Path,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    # Two failures in a row: a partial write whose cut-back (ftruncate) fails too, then later
+    # another partial write. The second cut-back must stop at the first's junk, not reach
+    # back into chunks already written and fsynced.
+    real_append, real_truncate = recorder_mod._append_bytes, os.ftruncate
+    plan = {"writes": 0}
+    fail_at = {3: "truncate_fails", 6: "truncate_ok"}
+    truncate = {"fail": False}
+
+    def append(fd: int, data: bytes) -> None:
+        plan["writes"] += 1
+        how = fail_at.get(plan["writes"])
+        if how is None:
+            real_append(fd, data)
+            return
+        truncate["fail"] = how == "truncate_fails"
+        os.write(fd, data[:10])
+        raise OSError(5, "Input/output error")
+
+    def ftruncate(fd: int, length: int) -> None:
+        if truncate["fail"]:
+            truncate["fail"] = False
+            raise OSError(5, "Input/output error")
+        real_truncate(fd, length)
+
+    monkeypatch.setattr(recorder_mod, "_append_bytes", append)
+    monkeypatch.setattr(recorder_mod.os, "ftruncate", ftruncate)
+    d = tmp_path / "rec"
+    with Recorder(d, {}, flush_s=0.01) as rec:
+        s = rec.stream("tick", TICK, 25)
+        for k in range(12):
+            s.append(_tick_rows(k * 5, 5))
+            deadline = time.monotonic() + 5.0
+            while rec.stats()["streams"]["tick"]["rows_buffered"] and \
+                    time.monotonic() < deadline:
+                time.sleep(0.005)
+    assert plan["writes"] >= 7  # both failures happened
+    sess = read_session(d)
+    np.testing.assert_array_equal(sess.streams["tick"], _tick_rows(0, 60))  # nothing lost
+
+
 def test_close_is_idempotent_and_late_appends_are_counted(tmp_path: Path) -> None:
     d = tmp_path / "rec"
     rec = Recorder(d, {})
