@@ -2,12 +2,12 @@
 
 Transport
 ---------
-pyserial opens and configures the port (baud, 8-N-1, raw, no flow control, an exclusive
-lock so two daemons cannot share a glove); after that the driver does its own non-blocking
-I/O on the port's file descriptor with ``loop.add_reader`` / ``loop.add_writer``. No thread:
-a record is 20–24 bytes at 100 Hz, so the event loop wakes once per record (or per burst),
-decodes it in microseconds, and nothing blocks the loop or needs a hand-off between threads.
-Opening the port (which can take a while on USB/Bluetooth) runs in a worker thread.
+A :class:`drivers.serial_port.SerialPort` (baud, 8-N-1, raw, no flow control, an exclusive
+lock so two daemons cannot share a glove) does non-blocking I/O on the port's file
+descriptor with ``loop.add_reader`` / ``loop.add_writer``. No reader thread: a record is
+20–24 bytes at 100 Hz, so the event loop wakes once per record (or per burst), decodes it in
+microseconds, and nothing blocks the loop or needs a hand-off between threads. Opening and
+closing the port (which can take a while on USB/Bluetooth) run in a worker thread.
 
 Connecting
 ----------
@@ -57,9 +57,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import serial
 
 from drivers.base import DeviceError, GloveRecord
+from drivers.serial_port import SerialPort
 
 from .calibration import Calibration, load_calibration
 from .protocol import (
@@ -171,12 +171,10 @@ class CyberGlove:
         self.cybertouch = False
         self._queue: deque[CyberGloveRecord] = deque(maxlen=int(queue_size))
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._serial: serial.Serial | None = None
-        self._fd: int | None = None
+        self._port = self._new_port()
         self._client = GloveClient()
         self._futures: deque[asyncio.Future[Any]] = deque()
         self._lock = asyncio.Lock()
-        self._wake = asyncio.Event()
         self._error: DeviceError | None = None
         self._streaming = False
         self._accept = False
@@ -203,19 +201,12 @@ class CyberGlove:
         await self.close()
         self._loop = asyncio.get_running_loop()
         self._lock = asyncio.Lock()
-        self._wake = asyncio.Event()
         self._error = None
         self.stats = GloveStats()
         self._queue.clear()
         self._client = GloveClient(RecordLayout(self.n_sensors))
-        try:
-            self._serial = await asyncio.to_thread(self._open)
-        except (serial.SerialException, OSError, ValueError) as exc:
-            raise DeviceError(self.name, f"cannot open {self.port}: {exc}",
-                              kind="disconnected") from exc
-        self._fd = self._serial.fileno()
-        os.set_blocking(self._fd, False)
-        self._loop.add_reader(self._fd, self._on_readable)
+        self._port = self._new_port()  # `port`, `baud`, ... may have changed since
+        await self._port.open()  # DeviceError("cannot open ...", kind="disconnected")
         try:
             await self._write(self._client.send(StopStream()))
             await self._drain()
@@ -234,23 +225,17 @@ class CyberGlove:
         if task is not None and not task.done():
             task.cancel()  # its `finally` switches the actuators off while the port is open
             await asyncio.wait({task}, timeout=0.3)
-        fd, self._fd = self._fd, None
         self._streaming = self._accept = False
-        if fd is not None:
-            if self._error is None or self._error.kind != "disconnected":
-                with contextlib.suppress(Exception):
-                    os.write(fd, bytes([0x03]))  # leave the glove idle for the next client
-            if self._loop is not None:
-                with contextlib.suppress(Exception):
-                    self._loop.remove_reader(fd)
-                with contextlib.suppress(Exception):
-                    self._loop.remove_writer(fd)
-        ser, self._serial = self._serial, None
-        if ser is not None:
-            with contextlib.suppress(Exception):
-                ser.close()
+        if self._port.is_open:  # not vanished: leave the glove idle for the next client
+            with contextlib.suppress(DeviceError):
+                self._port.write_nowait(bytes([0x03]))
+        await self._port.close()  # wakes readers
         self._fail_futures(DeviceError(self.name, "closed", kind="disconnected"))
-        self._wake.set()
+
+    def _new_port(self) -> SerialPort:
+        return SerialPort(self.port, self.baud, name=self.name, on_data=self._on_data,
+                          on_lost=self._lost, exclusive=self.exclusive,
+                          eof_reason="the port closed")
 
     async def read(self) -> CyberGloveRecord:
         """The next calibrated record (waits for it; DeviceError when stale or lost)."""
@@ -265,10 +250,7 @@ class CyberGlove:
             if remaining <= 0:
                 raise DeviceError(self.name, f"no record for {self.stale_s * 1e3:.0f} ms "
                                   f"({self.stale_periods:g} sample periods)", kind="stale")
-            self._wake.clear()
-            with contextlib.suppress(TimeoutError):
-                async with asyncio.timeout(remaining):
-                    await self._wake.wait()
+            await self._port.wait(remaining)  # woken by every chunk read, a loss, close
 
     # -- CyberTouch ------------------------------------------------------------------------
 
@@ -318,12 +300,6 @@ class CyberGlove:
             log.warning("%s: CyberTouch command refused: %s", self.name, ev.meaning)
 
     # -- connection steps ------------------------------------------------------------------
-
-    def _open(self) -> serial.Serial:
-        return serial.Serial(self.port, self.baud, bytesize=serial.EIGHTBITS,
-                             parity=serial.PARITY_NONE, stopbits=serial.STOPBITS_ONE,
-                             timeout=0, write_timeout=0, xonxoff=False, rtscts=False,
-                             exclusive=self.exclusive)
 
     async def _drain(self) -> None:
         """Wait until the line is quiet after the stop (records in flight are dropped)."""
@@ -444,58 +420,21 @@ class CyberGlove:
     def _check(self) -> None:
         if self._error is not None:
             raise self._error
-        if self._fd is None:
+        if self._port.fd is None:
             raise DeviceError(self.name, "not connected", kind="disconnected")
 
     async def _write(self, data: bytes) -> None:
-        view = memoryview(data)
-        while view:
-            self._check()
-            assert self._fd is not None and self._loop is not None
-            try:
-                n = os.write(self._fd, view)
-            except (BlockingIOError, InterruptedError):
-                await self._writable()
-                continue
-            except OSError as exc:
-                self._lost(f"write failed: {exc}")
-                raise self._error from exc  # type: ignore[misc]
-            view = view[n:]
-
-    async def _writable(self) -> None:
-        assert self._fd is not None and self._loop is not None
-        fut = self._loop.create_future()
-        fd = self._fd
-        self._loop.add_writer(fd, lambda: fut.done() or fut.set_result(None))
+        self._check()
         try:
-            async with asyncio.timeout(self.reply_timeout_s):
-                await fut
+            await self._port.write(data, self.reply_timeout_s)  # a loss raises self._error
         except TimeoutError:
             raise DeviceError(self.name, "the port does not take data", kind="timeout") from None
-        finally:
-            with contextlib.suppress(Exception):
-                self._loop.remove_writer(fd)
 
-    def _on_readable(self) -> None:
-        fd = self._fd
-        if fd is None:
-            return
-        try:
-            data = os.read(fd, 65536)
-        except (BlockingIOError, InterruptedError):
-            return
-        except OSError as exc:
-            self._lost(f"read failed: {exc}")
-            return
-        if not data:
-            self._lost("the port closed")
-            return
+    def _on_data(self, data: bytes) -> None:
+        """Called by the port for every chunk read (it logs a decoding bug and goes on)."""
         now = self._last_byte = time.monotonic()
-        try:
-            for ev in self._client.receive(data):
-                self._dispatch(ev, now)
-        except Exception:  # never let a bug kill the reader callback silently
-            log.exception("%s: decoding failed", self.name)
+        for ev in self._client.receive(data):
+            self._dispatch(ev, now)
 
     def _dispatch(self, ev: Any, now: float) -> None:
         if isinstance(ev, Record):
@@ -551,7 +490,6 @@ class CyberGlove:
                                             raw=raw, ticks=rec.timestamp, status=rec.status))
         self.stats.records += 1
         self._last_record = now
-        self._wake.set()
 
     def _resolve(self, ev: Any) -> None:
         while self._futures:
@@ -564,18 +502,15 @@ class CyberGlove:
         if self._error is None:
             self._error = DeviceError(self.name, message, kind="unplugged")
             log.warning("%s: %s", self.name, message)
-        self._wake.set()
 
-    def _lost(self, why: str) -> None:
-        """The port vanished: stop reading, fail everything waiting."""
+    def _lost(self, why: str) -> DeviceError:
+        """The port vanished (it has stopped reading and wakes readers): fail every
+        command waiting; the error is what the port raises from now on."""
         if self._error is None or self._error.kind != "disconnected":
             self._error = DeviceError(self.name, f"{self.port}: {why}", kind="disconnected")
             log.warning("%s: %s", self.name, self._error)
-        if self._fd is not None and self._loop is not None:
-            with contextlib.suppress(Exception):
-                self._loop.remove_reader(self._fd)
         self._fail_futures(self._error)
-        self._wake.set()
+        return self._error
 
     def _fail_futures(self, exc: DeviceError) -> None:
         while self._futures:

@@ -10,12 +10,13 @@ and keeps time. `DynamixelBus` offers the few transactions a driver needs:
 
 I/O model
 ---------
-The port's file descriptor is non-blocking and watched with `loop.add_reader`; the reader
-callback feeds the received bytes to the codec's incremental `StatusParser` and wakes the
-waiting transaction. Nothing blocks the event loop, and there is no thread: a transaction
-is a handful of bytes each way, so a thread would add a hand-off (and GIL contention with
-the control loop) on the latency path for no gain. Only `open()` runs in a worker thread,
-because opening a USB serial device can take long on a busy hub.
+The port is a `drivers.serial_port.SerialPort`: a non-blocking descriptor watched with
+`loop.add_reader`, whose callback feeds the received bytes to the codec's incremental
+`StatusParser`, after which the waiting transaction wakes. Nothing blocks the event loop,
+and there is no reader thread: a transaction is a handful of bytes each way, so a thread
+would add a hand-off (and GIL contention with the control loop) on the latency path for no
+gain. Only opening and closing run in a worker thread (a busy USB hub can be slow); this
+module adds the FTDI latency set-up to the opening.
 
 Transactions run one at a time (an `asyncio.Lock`): the bus is half duplex and a reply can
 only be matched to the request that caused it. Each transaction gets a fresh parser whose
@@ -52,10 +53,8 @@ returned and the caller looks at them.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 import os
-import termios
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -65,6 +64,7 @@ from typing import Any
 import serial
 
 from drivers.base import DeviceError
+from drivers.serial_port import SerialPort
 
 from . import protocol1, protocol2
 from .errors import BadChecksum, DynamixelDecodeError, Garbage
@@ -225,21 +225,19 @@ class DynamixelBus:
         self.latency_timer_s = latency_timer_s if latency_timer_s is not None else 0.0
         self._default_return_delay = float(return_delay_s)
         self._return_delays: dict[int, float] = {}
-        self._serial: serial.Serial | None = None
-        self._fd: int | None = None
+        self._port = self._new_port()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._lock: asyncio.Lock | None = None
         self._parser: Any = self._codec.StatusParser()
         self._inbox: list[Any] = []
         self._pending: _Pending | None = None
-        self._waiter: asyncio.Future[None] | None = None
         self._lost: str | None = "not open"
 
     # -- configuration -----------------------------------------------------------------------
 
     @property
     def is_open(self) -> bool:
-        return self._fd is not None and self._lost is None
+        return self._port.is_open and self._lost is None
 
     def return_delay(self, servo_id: int) -> float:
         return self._return_delays.get(servo_id, self._default_return_delay)
@@ -274,33 +272,23 @@ class DynamixelBus:
         """Open (or re-open) the port; `DeviceError(kind="disconnected")` if it is absent."""
         await self.close()
         loop = asyncio.get_running_loop()
-        try:
-            ser = await asyncio.to_thread(self._open_port)
-        except (OSError, serial.SerialException, ValueError) as exc:
-            raise DeviceError(self.name, f"cannot open {self.port}: {exc}",
-                              kind="disconnected") from exc
-        self._serial = ser
-        self._fd = ser.fileno()
-        self._loop = loop
-        self._lock = asyncio.Lock()
         self._parser = self._codec.StatusParser()
         self._inbox.clear()
+        self._port = self._new_port()  # `port`, `baud`, ... may have changed since
+        await self._port.open()
+        self._loop = loop
+        self._lock = asyncio.Lock()
         self._lost = None
-        loop.add_reader(self._fd, self._on_readable)
         log.info("%s: opened %s at %d bit/s, protocol %d.0, latency timer %.1f ms",
                  self.name, self.port, self.baud, self.protocol, 1000 * self.latency_timer_s)
 
-    def _open_port(self) -> serial.Serial:
-        ser = serial.Serial(self.port, self.baud, bytesize=8, parity="N", stopbits=1,
-                            timeout=0, write_timeout=0, exclusive=self.exclusive)
-        fd = ser.fileno()
-        os.set_blocking(fd, False)
-        # VMIN=1: with no data a read says EAGAIN, so an empty read means the port hung up.
-        attrs = termios.tcgetattr(fd)
-        attrs[6][termios.VMIN] = 1
-        attrs[6][termios.VTIME] = 0
-        termios.tcsetattr(fd, termios.TCSANOW, attrs)
-        termios.tcflush(fd, termios.TCIOFLUSH)
+    def _new_port(self) -> SerialPort:
+        return SerialPort(self.port, self.baud, name=self.name, on_data=self._on_data,
+                          on_lost=self._port_lost, configure=self._configure_adapter,
+                          exclusive=self.exclusive)
+
+    def _configure_adapter(self, ser: serial.Serial) -> None:
+        """In the port's opening thread: the FTDI latency timer (see `reply_timeout`)."""
         if self.low_latency and detect_latency_timer(self.port) is not None:
             try:
                 ser.set_low_latency_mode(True)
@@ -310,55 +298,24 @@ class DynamixelBus:
         if self._configured_latency is None:
             detected = detect_latency_timer(self.port)
             self.latency_timer_s = 0.0 if detected is None else detected
-        return ser
 
     async def close(self) -> None:
         """Close the port; pending transactions fail as disconnected. Idempotent."""
-        fd, ser = self._fd, self._serial
-        self._fd = self._serial = None
-        if fd is not None and self._loop is not None:
-            with contextlib.suppress(Exception):
-                self._loop.remove_reader(fd)
-        self._lost = self._lost or "closed"
-        self._wake()
-        if ser is not None:
-            with contextlib.suppress(Exception):
-                ser.close()
+        self._lost = self._lost or "closed"  # before the port wakes the waiting transaction
+        await self._port.close()
 
     # -- receiving ---------------------------------------------------------------------------
 
-    def _on_readable(self) -> None:
-        fd = self._fd
-        if fd is None:
-            return
-        try:
-            data = os.read(fd, 4096)
-        except (BlockingIOError, InterruptedError):
-            return
-        except OSError as exc:
-            self._port_lost(f"read failed: {exc}")
-            return
-        if not data:
-            self._port_lost("the port hung up")
-            return
+    def _on_data(self, data: bytes) -> None:
         self.stats.bytes_in += len(data)
         self._inbox.extend(self._parser.feed(data))
-        self._wake()
 
-    def _port_lost(self, why: str) -> None:
+    def _port_lost(self, why: str) -> DeviceError:
         if self._lost is None:
             self.stats.disconnects += 1
             log.warning("%s: %s vanished (%s)", self.name, self.port, why)
         self._lost = f"{self.port} vanished ({why})"
-        if self._fd is not None and self._loop is not None:
-            with contextlib.suppress(Exception):
-                self._loop.remove_reader(self._fd)
-        self._wake()
-
-    def _wake(self) -> None:
-        waiter = self._waiter
-        if waiter is not None and not waiter.done():
-            waiter.set_result(None)
+        return DeviceError(self.name, self._lost, kind="disconnected")
 
     def _check_link(self) -> None:
         if self._lost is not None:
@@ -393,34 +350,15 @@ class DynamixelBus:
     # -- sending -----------------------------------------------------------------------------
 
     async def _send(self, data: bytes) -> None:
-        view = memoryview(data)
-        while view:
-            self._check_link()
-            assert self._fd is not None
-            try:
-                n = os.write(self._fd, view)
-            except (BlockingIOError, InterruptedError):
-                await self._writable()
-                continue
-            except OSError as exc:
-                self._port_lost(f"write failed: {exc}")
-                raise DeviceError(self.name, str(self._lost), kind="disconnected") from exc
-            self.stats.bytes_out += n
-            view = view[n:]
-
-    async def _writable(self) -> None:
-        assert self._loop is not None and self._fd is not None
-        fut: asyncio.Future[None] = self._loop.create_future()
-        fd = self._fd
-        self._loop.add_writer(fd, lambda: fut.done() or fut.set_result(None))
+        self._check_link()
+        sent = self._port.bytes_out
         try:
-            await asyncio.wait_for(fut, 1.0)
+            await self._port.write(data, timeout=1.0)
         except TimeoutError:
             raise DeviceError(self.name, f"{self.port} does not accept data",
                               kind="timeout") from None
         finally:
-            with contextlib.suppress(Exception):
-                self._loop.remove_writer(fd)
+            self.stats.bytes_out += self._port.bytes_out - sent
 
     # -- transactions ------------------------------------------------------------------------
 
@@ -458,23 +396,12 @@ class DynamixelBus:
                     self._inbox.extend(self._parser.flush())
                     self._drain(pending)
                     break
-                await self._wait(remaining)
+                await self._port.wait(remaining)
             if not pending.complete:
                 self.stats.timeouts += 1
             return pending.replies
         finally:
             self._pending = None
-
-    async def _wait(self, seconds: float) -> None:
-        assert self._loop is not None
-        waiter: asyncio.Future[None] = self._loop.create_future()
-        self._waiter = waiter
-        handle = self._loop.call_later(seconds, lambda: waiter.done() or waiter.set_result(None))
-        try:
-            await waiter
-        finally:
-            handle.cancel()
-            self._waiter = None
 
     def _lock_or_fail(self) -> asyncio.Lock:
         self._check_link()
