@@ -95,7 +95,8 @@ def _print(summary: dict[str, Any], args: argparse.Namespace, cfg: Config,
     print(f"EMG sample -> servo command: p50 {e2c['p50_ms']:.2f} ms, p99 {e2c['p99_ms']:.2f} ms,"
           f" max {e2c['max_ms']:.2f} ms")
     print(f"shutdown after the stop request: {shutdown_s * 1e3:.0f} ms; "
-          f"learning updates {summary['learning_updates']}; faults {len(summary['faults'])}")
+          f"learning updates {summary['learning_updates']}; faults {len(summary['faults'])}; "
+          f"arm reads missed (every joint stopped that tick) {summary['arm_missed_reads']}")
     print(f"context switches: involuntary {csw[0]}, voluntary {csw[1]}; load average "
           f"{os.getloadavg()[0]:.2f} at the end")
     for f in summary["faults"]:

@@ -437,6 +437,10 @@ def _validate(cfg: Config) -> None:
             raise ConfigError(f"arm.drive_watchdog_s: must be longer than two ticks "
                               f"({2 * d.tick_s} s: the controller's heartbeat goes out once "
                               f"a tick), got {a.drive_watchdog_s}")
+        if a.pdo_timeout_s >= 0.5 * d.tick_s:
+            raise ConfigError(f"arm.pdo_timeout_s: must be under half a tick "
+                              f"({0.5 * d.tick_s} s: the tick allows the arm read no more), "
+                              f"got {a.pdo_timeout_s}")
         for attr in ("heartbeat_period_s", "drive_watchdog_s"):
             v = getattr(a, attr)
             if v > 65.535:

@@ -97,6 +97,7 @@ class _DeviceHealth:
     connected: bool = False
     last_error: str = ""
     reconnects: int = 0
+    missed_reads: int = 0  # arm reads no joint answered in time (each stopped every joint)
 
 
 @dataclass
@@ -122,6 +123,7 @@ class RunSummary:
                 "emg_to_command_ms": t.get("emg_to_command", {}),
                 "control_ms": t.get("control", {}),
                 "histogram": t.get("histogram", {}),
+                "arm_missed_reads": t.get("arm_missed_reads", 0),
                 "faults": self.faults, "max_abs_command": self.max_abs_command,
                 "learning_updates": self.learning_updates,
                 "weights_saved": self.weights_saved, "recording": self.recording,
@@ -403,6 +405,22 @@ class Daemon:
             except Exception as exc:
                 log.debug("glove: buzz %s failed: %s", pattern, exc)
 
+    def _arm_missed(self, exc: BaseException) -> bool:
+        """A failed arm read. A read that no joint answered in time stops every joint for
+        this tick; silence lasting `safety.arm_stale_s` latches a fault and reconnects, as
+        for one servo. Any other failure latches at once. True while only missed."""
+        if isinstance(exc, TimeoutError) or getattr(exc, "kind", None) == "timeout":
+            now = self.clock()
+            first = self._silent.setdefault("arm", now)
+            self.health["arm"].missed_reads += 1
+            if now - first < self.cfg.safety.arm_stale_s:
+                log.debug("arm: a read got no reply in time (%s); every joint stops this "
+                          "tick", exc or "timeout")
+                return True
+            self._silent.pop("arm", None)
+        self._arm_failed(exc)
+        return False
+
     def _arm_failed(self, exc: BaseException) -> None:
         kind = "timeout" if isinstance(exc, TimeoutError) else getattr(exc, "kind", "error")
         msg = str(exc) or "no reply from the arm"
@@ -427,17 +445,20 @@ class Daemon:
                 self._switch_mode()
                 switched = True
             arm_io = self.health["arm"].connected and not self._arm_maintenance
+            missed = False
             if arm_io:
                 try:
                     reading = await asyncio.wait_for(arm.read(), io_timeout)
                 except (DeviceError, TimeoutError) as exc:
-                    self._arm_failed(exc)
+                    missed = self._arm_missed(exc)
                 else:
+                    self._silent.pop("arm", None)
                     self._take_reading(reading)
             now = self.clock()  # after the read, so that every age is >= 0
             r = self._reading
             arm_age = (now - r.t) if r is not None else math.inf
-            positions = r.positions if r is not None else nan
+            # A missed read leaves every position unknown this tick: the gate stops them all.
+            positions = r.positions if r is not None and not missed else nan
             velocities = r.velocities if r is not None else self._velocities
             # A mode switch's tick holds every joint: stop, switch, resume on the next tick.
             c0 = time.perf_counter()
@@ -645,7 +666,8 @@ class Daemon:
             "faults": self.latch.faults, "faulted": self.latch.faulted,
             "warnings": dict(self.warnings),
             "devices": {k: {"connected": h.connected, "last_error": h.last_error,
-                            "reconnects": h.reconnects} for k, h in self.health.items()},
+                            "reconnects": h.reconnects, "missed_reads": h.missed_reads}
+                        for k, h in self.health.items()},
             "learning": {"updates": c.updates, "weights": str(self.weights_path)},
             "recording": ({"directory": str(self.recording_dir), **self.recorder.stats()}
                           if self.recorder is not None else None),
@@ -737,6 +759,7 @@ class Daemon:
         ticks = self.tick_sched.stats().as_dict()
         ticks["emg_to_command"] = self.latency.as_dict()
         ticks["control"] = self.control_time.as_dict()
+        ticks["arm_missed_reads"] = self.health["arm"].missed_reads
         return RunSummary(self.exit_code, str(self.controller.mode), ticks, self.latch.faults,
                           {j: float(self._max_cmd[k]) for k, j in enumerate(self.names)},
                           self.controller.updates, self._weights_saved,

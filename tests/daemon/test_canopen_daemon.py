@@ -304,6 +304,7 @@ def test_config_checks_can_node_ids_and_timing(tmp_path: Path) -> None:
                      ({"controller_node_id": 5}, "arm.controller_node_id"),
                      ({"heartbeat_timeout_s": 0.01}, "arm.heartbeat_timeout_s"),
                      ({"drive_watchdog_s": 0.05}, "arm.drive_watchdog_s"),
+                     ({"pdo_timeout_s": 0.03}, "arm.pdo_timeout_s"),
                      ({"can_interface": "carrier_pigeon"}, "arm.can_interface")):
         with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
             from_mapping({"arm": {**base, **arm}})

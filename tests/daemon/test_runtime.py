@@ -364,3 +364,27 @@ async def test_no_command_exceeds_the_bounds_with_hostile_weights(tmp_path: Path
         lo, hi = cfg.joint_limits(j)
         assert np.nanmin(pos[f"pos_{j}"]) >= lo - 1e-9 and np.nanmax(pos[f"pos_{j}"]) <= hi + 1e-9
     assert not math.isnan(summary.max_abs_command["hand"])
+
+
+async def test_one_missed_arm_read_stops_every_joint_for_that_tick_only(tmp_path: Path) -> None:
+    cfg = make_cfg(tmp_path)
+    daemon, dev = make_daemon(cfg, Mode.RECORD, 2.5, tmp_path)
+    missed_at: list[int] = []
+
+    async def script() -> None:
+        await until(lambda: daemon.tick_sched.stats().ticks > 20)
+        missed_at.append(daemon.tick_sched.stats().ticks)
+        dev.arm.fail_next(1, "timeout")
+
+    summary = await run_with(daemon, script)
+    assert summary.exit_code == 0
+    assert [f for f in summary.faults if f["latched"]] == []  # shorter than arm_stale_s
+    assert summary.as_dict()["arm_missed_reads"] == 1
+    t = ticks(tmp_path)
+    blind = np.flatnonzero(np.isnan(t["pos_elbow"][10:])) + 10
+    assert blind.size == 1 and blind[0] >= missed_at[0] - 1
+    for j in cfg.arm.joints.names():  # the tick that could not see the arm moved nothing
+        assert t[f"cmd_out_{j}"][blind[0]] == 0.0, j
+    # ... and the ticks after it went on teleoperating.
+    assert np.any(t["cmd_out_wrist_flex"][blind[0] + 1:] != 0.0)
+    assert not t["faulted"].any()
