@@ -101,6 +101,7 @@ class Controller:
         self.mu = np.zeros(n_l)
         self.sigma = np.ones(n_l)
         self._x_prev: np.ndarray | None = None
+        self._seen_prev = np.ones(n_l, dtype=bool)  # each learner's previous state was known
         self._x = np.empty((n_l, 4))  # the learners' normalised states (the coder clips)
         sp = self.setup.space
         self._ranges = ((sp.emg[0], sp.emg[1] - sp.emg[0]),
@@ -195,22 +196,29 @@ class Controller:
             self._x_prev = None
             return False
         pos_l = positions[self.learned]
+        # A joint whose reply was missed this tick reads NaN: that learner's state and
+        # reward are unknown, so it neither learns from this tick nor from the next (whose
+        # previous state this would be). A NaN reward would poison its weights for good.
+        seen = np.isfinite(pos_l) & bool(np.isfinite(positions[self.elbow])
+                                         and np.isfinite(velocities[self.elbow]))
         x = self._x
         x[:, 0], x[:, 1], x[:, 2] = self._fixed_inputs(inputs.emg_diff, positions[self.elbow],
                                                        velocities[self.elbow])
-        x[:, 3] = (pos_l - self._lo) / (self._hi - self._lo)
+        x[:, 3] = np.where(seen, (pos_l - self._lo) / (self._hi - self._lo), 0.5)
         feats = self.setup.coder.encode(x)
         learned = False
         if self.learning and self._x_prev is not None and self._have_action:
-            known = np.isfinite(targets)
+            # Each learner learns only from ticks where its own target is known.
+            known = np.isfinite(targets) & seen & self._seen_prev
             if known.any():
-                # Each learner learns only from ticks where its own target is known.
-                reward = np.where(known, -np.abs(np.where(known, targets, 0.0) - pos_l), 0.0)
+                reward = np.where(known, -np.abs(np.where(known, targets, 0.0)
+                                                 - np.where(known, pos_l, 0.0)), 0.0)
                 bank.update(self._x_prev, feats, reward, self.action, self.action_mu,
                             self.action_sigma, self.setup.params, mask=known)
                 self.updates += 1
                 learned = True
         self._x_prev = feats
+        self._seen_prev = seen
         self.mu, self.sigma = bank.policy(feats, self.setup.params)
         if not self._have_action:
             self.draw_actions()

@@ -81,19 +81,23 @@ class _Device:
         self._fail_left = 0
         self._fail_kind = "timeout"
         self._fail_delay = 0.0
+        self._fail_only: str | None = None
         self._waiters: set[asyncio.Future[None]] = set()
         self.connect_count = 0  # successful connect() calls
 
     # -- injection ---------------------------------------------------------------------------
 
-    def fail_next(self, n: int = 1, kind: str = "timeout", *, delay_s: float = 0.0) -> None:
-        """The next ``n`` transactions raise ``DeviceError(kind=kind)``, each after
-        ``delay_s`` (a real timeout takes its time). ``connect``/``close`` are not counted."""
+    def fail_next(self, n: int = 1, kind: str = "timeout", *, delay_s: float = 0.0,
+                  only: str | None = None) -> None:
+        """The next ``n`` transactions (of kind ``only``, e.g. "read", if given) raise
+        ``DeviceError(kind=kind)``, each after ``delay_s`` (a real timeout takes its time).
+        ``connect``/``close`` are not counted."""
         if n < 0 or delay_s < 0:
             raise ValueError("n and delay_s must be >= 0")
         self._fail_left = int(n)
         self._fail_kind = kind
         self._fail_delay = float(delay_s)
+        self._fail_only = only
 
     def vanish(self) -> None:
         """Unplug: every call but ``close()`` raises "disconnected" until :meth:`restore`."""
@@ -134,8 +138,8 @@ class _Device:
         self._connected = False
         self._wake_waiters()
 
-    async def _maybe_fail(self) -> None:
-        if self._fail_left > 0:
+    async def _maybe_fail(self, what: str = "") -> None:
+        if self._fail_left > 0 and self._fail_only in (None, what):
             self._fail_left -= 1
             if self._fail_delay > 0:
                 await self._wait_until(self._clock() + self._fail_delay)
@@ -300,7 +304,7 @@ class FakeArm(_Device):
     async def _transaction(self, what: str, stallable: bool) -> float:
         """Link check, injected failure, stall and bus latency; returns the completion time."""
         self._check_link()
-        await self._maybe_fail()
+        await self._maybe_fail(what)
         if stallable and self._clock() < self._stall_until:
             await self._wait_until(self._stall_until)
         if self.latency_s > 0:

@@ -374,7 +374,7 @@ async def test_one_missed_arm_read_stops_every_joint_for_that_tick_only(tmp_path
     async def script() -> None:
         await until(lambda: daemon.tick_sched.stats().ticks > 20)
         missed_at.append(daemon.tick_sched.stats().ticks)
-        dev.arm.fail_next(1, "timeout")
+        dev.arm.fail_next(1, "timeout", only="read")
 
     summary = await run_with(daemon, script)
     assert summary.exit_code == 0
@@ -388,3 +388,25 @@ async def test_one_missed_arm_read_stops_every_joint_for_that_tick_only(tmp_path
     # ... and the ticks after it went on teleoperating.
     assert np.any(t["cmd_out_wrist_flex"][blind[0] + 1:] != 0.0)
     assert not t["faulted"].any()
+
+
+async def test_missed_arm_reads_never_poison_online_learning(tmp_path: Path) -> None:
+    # A tick that could not read the arm has no state and no reward: learning from it would
+    # put NaN into the weights for good (found by the daemon soak).
+    cfg = make_cfg(tmp_path)
+    weights = tmp_path / "online.npz"
+    daemon, dev = make_daemon(cfg, Mode.LEARN, 3.0, tmp_path, weights=weights)
+
+    async def script() -> None:
+        for k in range(5):
+            await until(lambda k=k: daemon.tick_sched.stats().ticks > 10 + 10 * k)
+            dev.arm.fail_next(1, "timeout", only="read")
+
+    summary = await run_with(daemon, script)
+    assert summary.exit_code == 0, summary.errors
+    assert summary.as_dict()["arm_missed_reads"] == 5
+    assert summary.weights_saved == str(weights)  # a diverged learner is never saved
+    setup = learners.setup_from_config(cfg)
+    bank, _meta = learners.load(weights, setup)
+    assert np.isfinite(bank.data).all() and np.isfinite(bank.scal).all()
+    assert daemon.controller.updates > 40
