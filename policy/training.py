@@ -313,3 +313,13 @@ def warm_up() -> None:
                 {"j": 2.0})
     rp.run(4, learn=True)
     rp.run(2, learn=False, greedy=True)
+    # The daemon's per-tick path calls the kernels one state at a time, through other entry
+    # points than the replay: compile those too (same dtypes and layouts as the controller),
+    # or the first online tick would stall for the JIT.
+    params = AcrlParams.paper(coder.n_active)
+    feats = coder.encode(np.full((1, coder.n_inputs), 0.5))
+    mu, sigma = bank.policy(feats, params)
+    reward = np.where(np.ones(1, dtype=bool), -1.0, 0.0)
+    bank.update(feats, feats, reward, mu.copy(), mu, sigma, params,
+                mask=np.ones(1, dtype=bool))
+    bank.reset_traces(params)

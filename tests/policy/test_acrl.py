@@ -183,3 +183,20 @@ def test_joints_stay_within_limits_and_velocity_bound() -> None:
     assert pos[:, 0].min() >= 2.9 and pos[:, 0].max() <= 3.1
     step = np.abs(np.diff(pos, axis=0))
     assert step.max() <= 0.5 * 0.04 + 1e-12
+
+
+def test_warm_up_compiles_the_daemons_per_tick_entry_points() -> None:
+    # With a cold numba cache, the first online tick once stalled ~0.8 s compiling these
+    # (longer than the CANopen drives' controller watchdog): warm_up must cover them. A
+    # fresh process, so that no other test has compiled them already.
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = ("from policy import acrl, tiles; from policy.training import warm_up; warm_up(); "
+            "print(all(k.signatures for k in (acrl.learn_all, acrl.policy_all, "
+            "tiles.encode_many)))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parents[2], timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "True"
