@@ -10,6 +10,9 @@ safety gate is the first line, not the only one.
 
 from __future__ import annotations
 
+import asyncio
+import logging
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
@@ -39,6 +42,40 @@ class DeviceFault:
     message: str
     active: bool = True
     warning: bool = False
+
+
+def fault_changes(source: str, current: Mapping[str, str], reported: Mapping[str, str],
+                  warning_kinds: Collection[str], log: logging.Logger, *,
+                  quiet: Collection[str] = ()) -> list[DeviceFault]:
+    """A part's faults as a reading carries them: each condition in `current` (kind ->
+    message) active, each one of `reported` (the last reading's) that has gone once more
+    inactive. New conditions are logged as warnings (except the `quiet` kinds), gone ones
+    at info."""
+    events = []
+    for kind, msg in current.items():
+        if kind not in reported and kind not in quiet:
+            log.warning("%s fault: %s", source, msg)
+        events.append(DeviceFault(source, kind, msg, True, kind in warning_kinds))
+    for kind, msg in reported.items():
+        if kind not in current:
+            log.info("%s: %s cleared", source, kind)
+            events.append(DeviceFault(source, kind, msg, False, kind in warning_kinds))
+    return events
+
+
+class LoopLock:
+    """An `asyncio.Lock` for the running event loop: a driver outlives an `asyncio.run`,
+    and a lock created on one loop cannot be awaited on another. Call it to get the lock."""
+
+    def __init__(self) -> None:
+        self._lock: asyncio.Lock | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+
+    def __call__(self) -> asyncio.Lock:
+        loop = asyncio.get_running_loop()
+        if self._lock is None or self._loop is not loop:
+            self._lock, self._loop = asyncio.Lock(), loop
+        return self._lock
 
 
 @dataclass(frozen=True)

@@ -106,7 +106,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.base import ArmReading, DeviceError, DeviceFault
+from drivers.base import ArmReading, DeviceError, DeviceFault, LoopLock, fault_changes
 from drivers.dynamixel.bus import BusTimeout, DynamixelBus
 from drivers.dynamixel.errors import HardwareErrorStatus, Protocol1Error
 from drivers.dynamixel.protocol1 import pack_value, unpack_value
@@ -364,8 +364,7 @@ class BentoArm:
         self._bound = np.array([min(j.max_velocity, self.max_velocity) for j in joints])
         self._connected = False
         self._torque_on = False
-        self._lock_obj: asyncio.Lock | None = None
-        self._lock_loop: asyncio.AbstractEventLoop | None = None
+        self._loop_lock = LoopLock()
         self.reads = 0
         self.commands = 0
         self.instruction_errors = 0  # status packets flagging a bad instruction
@@ -384,10 +383,7 @@ class BentoArm:
     @property
     def _lock(self) -> asyncio.Lock:
         """Serialises the driver's multi-transaction operations; one per event loop."""
-        loop = asyncio.get_running_loop()
-        if self._lock_obj is None or self._lock_loop is not loop:
-            self._lock_obj, self._lock_loop = asyncio.Lock(), loop
-        return self._lock_obj
+        return self._loop_lock()
 
     # -- state -------------------------------------------------------------------------------
 
@@ -680,15 +676,7 @@ class BentoArm:
         events = []
         for s in self._servos:
             now = self._conditions(s)
-            for kind, msg in now.items():
-                if kind not in s.reported:
-                    log.warning("%s fault: %s", s.source, msg)
-                events.append(DeviceFault(s.source, kind, msg, True, kind in WARNING_KINDS))
-            for kind, msg in s.reported.items():
-                if kind not in now:
-                    log.info("%s: %s cleared", s.source, kind)
-                    events.append(DeviceFault(s.source, kind, msg, False,
-                                              kind in WARNING_KINDS))
+            events += fault_changes(s.source, now, s.reported, WARNING_KINDS, log)
             s.reported = now
         return tuple(events)
 

@@ -89,7 +89,7 @@ from typing import Any
 import can
 import numpy as np
 
-from drivers.base import ArmReading, DeviceError, DeviceFault
+from drivers.base import ArmReading, DeviceError, DeviceFault, LoopLock, fault_changes
 from drivers.canopen import cia402, protocol
 from drivers.canopen.cia402 import DriveState
 from drivers.canopen.protocol import Frame, NmtCommand, NmtState
@@ -226,8 +226,7 @@ class CanArm:
         self._pdo_waiter: asyncio.Future[None] | None = None
         self._sdo_waiters: dict[int, tuple[int, int, asyncio.Future[Any]]] = {}
         self._changed: asyncio.Event | None = None
-        self._lock_obj: asyncio.Lock | None = None
-        self._lock_loop: asyncio.AbstractEventLoop | None = None
+        self._loop_lock = LoopLock()
         self.counters = {"frames_in": 0, "frames_out": 0, "malformed": 0, "sdo_retries": 0,
                          "sdo_aborts": 0, "pdo_misses": 0, "emcy": 0}
 
@@ -254,10 +253,7 @@ class CanArm:
     @property
     def _lock(self) -> asyncio.Lock:
         """Serialises the driver's operations; one per event loop."""
-        loop = asyncio.get_running_loop()
-        if self._lock_obj is None or self._lock_loop is not loop:
-            self._lock_obj, self._lock_loop = asyncio.Lock(), loop
-        return self._lock_obj
+        return self._loop_lock()
 
     # -- state -------------------------------------------------------------------------------
 
@@ -621,15 +617,9 @@ class CanArm:
         events = []
         for n in self._nodes:
             cur = self._conditions(n, now)
-            for kind, msg in cur.items():
-                if kind not in n.reported and kind != "timeout":
-                    log.warning("%s fault: %s", n.source, msg)
-                events.append(DeviceFault(n.source, kind, msg, True, kind in WARNING_KINDS))
-            for kind, msg in n.reported.items():
-                if kind not in cur:
-                    log.info("%s: %s cleared", n.source, kind)
-                    events.append(DeviceFault(n.source, kind, msg, False,
-                                              kind in WARNING_KINDS))
+            # A missed PDO is counted, not logged: the daemon latches lasting silence.
+            events += fault_changes(n.source, cur, n.reported, WARNING_KINDS, log,
+                                    quiet=("timeout",))
             n.reported = cur
         return tuple(events)
 

@@ -69,7 +69,6 @@ import argparse
 import contextlib
 import logging
 import math
-import signal
 import sys
 import threading
 import time
@@ -84,6 +83,7 @@ from drivers.canopen import cia402 as c4
 from drivers.canopen import protocol as co
 from drivers.canopen.cia402 import DriveState
 from drivers.canopen.protocol import Frame, NmtCommand, NmtState
+from drivers.sim.serving import stop_on_signals
 
 __all__ = [
     "DEFAULT_CHANNELS",
@@ -1143,34 +1143,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     channel = args.channel or DEFAULT_CHANNELS.get(args.interface, "bento-can")
     sim = CanDriveSimulator(specs, interface=args.interface, channel=channel,
                             physics_hz=args.physics_hz, bitrate=args.bitrate)
-    stop = threading.Event()
-
-    def on_signal(signum: int, frame: object) -> None:
-        stop.set()
-
-    previous = {}
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        with contextlib.suppress(ValueError):  # not the main thread: rely on the caller
-            previous[sig] = signal.signal(sig, on_signal)
-    try:
+    with stop_on_signals() as stop:
         try:
-            sim.start()
-        except (can.CanError, OSError, ValueError, ImportError) as exc:
-            print(f"bento-lfd simulate arm: cannot open {args.interface} channel "
-                  f"{channel}: {exc}", file=sys.stderr)
-            return 1
-        print(f"serving CiA 402 drives {','.join(map(str, sim.nodes))} on "
-              f"{args.interface} channel {channel}", flush=True)
-        if args.interface == "virtual":
-            print("note: a virtual bus reaches this process only", file=sys.stderr)
-        deadline = None if args.duration is None else time.monotonic() + args.duration
-        while not stop.wait(0.1):
-            if deadline is not None and time.monotonic() >= deadline:
-                break
-    finally:
-        sim.stop()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+            try:
+                sim.start()
+            except (can.CanError, OSError, ValueError, ImportError) as exc:
+                print(f"bento-lfd simulate arm: cannot open {args.interface} channel "
+                      f"{channel}: {exc}", file=sys.stderr)
+                return 1
+            print(f"serving CiA 402 drives {','.join(map(str, sim.nodes))} on "
+                  f"{args.interface} channel {channel}", flush=True)
+            if args.interface == "virtual":
+                print("note: a virtual bus reaches this process only", file=sys.stderr)
+            deadline = None if args.duration is None else time.monotonic() + args.duration
+            while not stop.wait(0.1):
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
+        finally:
+            sim.stop()
     return 0
 
 

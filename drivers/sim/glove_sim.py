@@ -50,7 +50,6 @@ import math
 import os
 import queue
 import selectors
-import signal
 import threading
 import time
 import tty
@@ -88,6 +87,7 @@ from drivers.cyberglove.protocol import (
     period_words,
 )
 from drivers.sim.person import VirtualPerson
+from drivers.sim.serving import stop_on_signals
 
 __all__ = ["GloveSimulator", "main"]
 
@@ -599,16 +599,13 @@ def main(argv: Sequence[str] | None = None, *, person: VirtualPerson | None = No
                          right_handed=not args.left, cybertouch=not args.no_touch,
                          rate_hz=args.rate, time_scale=args.time_scale, link=args.link,
                          streaming=args.streaming, start_t=args.start_monotonic)
-    done = threading.Event()
-    old = {s: signal.signal(s, lambda *_: done.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        print(sim.start(), flush=True)
-        while not done.wait(0.5):
-            pass
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-        sim.stop()
+    with stop_on_signals() as done:
+        try:
+            print(sim.start(), flush=True)
+            while not done.wait(0.5):
+                pass
+        finally:
+            sim.stop()
     print(json.dumps(sim.summary()), flush=True)
     return 0
 

@@ -67,7 +67,6 @@ import math
 import os
 import queue
 import selectors
-import signal
 import threading
 import time
 import tty
@@ -79,6 +78,7 @@ from typing import Any
 from drivers.dynamixel import protocol1 as p1
 from drivers.dynamixel import protocol2 as p2
 from drivers.dynamixel.errors import BadChecksum, Garbage, Protocol1Error, Protocol2ErrorCode
+from drivers.sim.serving import stop_on_signals
 
 __all__ = [
     "BENTO_ANGLE_LIMITS",
@@ -1148,26 +1148,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     sim = ServoBusSimulator(args.protocol, baud=args.baud, link=args.link,
                             return_delay_us=args.return_delay_us,
                             emulate_wire=not args.no_wire_time)
-    stop = threading.Event()
-
-    def on_signal(signum: int, frame: object) -> None:
-        stop.set()
-
-    previous = {}
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        with contextlib.suppress(ValueError):  # not the main thread: rely on the caller
-            previous[sig] = signal.signal(sig, on_signal)
-    path = sim.start()
-    try:
-        print(path, flush=True)
-        while not stop.wait(0.5):
-            pass
-    finally:
-        sim.stop()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    with stop_on_signals() as stop:
+        path = sim.start()
+        try:
+            print(path, flush=True)
+            while not stop.wait(0.5):
+                pass
+        finally:
+            sim.stop()
     return 0
-
 
 if __name__ == "__main__":
     raise SystemExit(main())

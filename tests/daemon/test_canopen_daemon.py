@@ -90,21 +90,6 @@ async def until(predicate: Any, timeout: float = 15.0) -> None:
         await asyncio.sleep(0.01)
 
 
-def trained_weights(cfg: Config, path: Path) -> Path:
-    from daemon import learners
-    from daemon.synthetic import generate_demonstration
-    from policy.training import Replay, train
-
-    setup = learners.setup_from_config(cfg)
-    demo = generate_demonstration(cfg, 60.0, seed=4)
-    bank = setup.new_bank()
-    rp = Replay(demo, setup.joints, setup.space, setup.coder, setup.params, bank, setup.tick_s,
-                setup.hold_s, setup.bounds, seed=1)
-    train(rp, 5.0, 60.0)
-    learners.save(path, setup, bank, {"test": True})
-    return path
-
-
 async def test_record_mode_teleoperates_the_can_joints(tmp_path: Path, sim_for: Any) -> None:
     cfg = can_cfg(tmp_path)
     sim = sim_for(cfg)
@@ -141,8 +126,8 @@ async def test_learn_mode_acts_and_learns_on_can_joints(tmp_path: Path, sim_for:
     assert len(moved) > 3  # sampled actions reached the drive
 
 
-async def test_deploy_mode_runs_learned_policies_on_can_joints(tmp_path: Path,
-                                                               sim_for: Any) -> None:
+async def test_deploy_mode_runs_learned_policies_on_can_joints(
+        tmp_path: Path, sim_for: Any, trained_weights: Any) -> None:
     cfg = can_cfg(tmp_path)
     weights = trained_weights(cfg, tmp_path / "w.npz")
     sim = sim_for(cfg)

@@ -67,20 +67,6 @@ def ticks(tmp_path: Path) -> np.ndarray:
     return read_session(tmp_path / "rec").streams["tick"]
 
 
-def trained_weights(cfg: Config, path: Path) -> Path:
-    from daemon.synthetic import generate_demonstration
-    from policy.training import Replay, train
-
-    setup = learners.setup_from_config(cfg)
-    demo = generate_demonstration(cfg, 60.0, seed=4)
-    bank = setup.new_bank()
-    rp = Replay(demo, setup.joints, setup.space, setup.coder, setup.params, bank, setup.tick_s,
-                setup.hold_s, setup.bounds, seed=1)
-    train(rp, 5.0, 60.0)
-    learners.save(path, setup, bank, {"test": True})
-    return path
-
-
 async def test_record_mode_teleoperates_and_records_every_stream(tmp_path: Path) -> None:
     cfg = make_cfg(tmp_path)
     daemon, dev = make_daemon(cfg, Mode.RECORD, 2.0, tmp_path)
@@ -120,7 +106,8 @@ async def test_learn_mode_learns_online_and_saves_weights(tmp_path: Path) -> Non
     assert np.abs(bank.arrays(setup.params)["w_mu"]).sum() > 0
 
 
-async def test_deploy_moves_learned_joints_without_learning(tmp_path: Path) -> None:
+async def test_deploy_moves_learned_joints_without_learning(tmp_path: Path,
+                                                            trained_weights: Any) -> None:
     cfg = make_cfg(tmp_path)
     weights = trained_weights(cfg, tmp_path / "w.npz")
     before = weights.read_bytes()

@@ -1,0 +1,31 @@
+"""Fixtures the daemon tests share."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from daemon import learners
+from daemon.config import Config
+
+
+def _trained_weights(cfg: Config, path: Path) -> Path:
+    """A weights file trained briefly (5 min of experience) on a generated demonstration."""
+    from daemon.synthetic import generate_demonstration
+    from policy.training import Replay, train
+
+    setup = learners.setup_from_config(cfg)
+    demo = generate_demonstration(cfg, 60.0, seed=4)
+    bank = setup.new_bank()
+    rp = Replay(demo, setup.joints, setup.space, setup.coder, setup.params, bank, setup.tick_s,
+                setup.hold_s, setup.bounds, seed=1)
+    train(rp, 5.0, 60.0)
+    learners.save(path, setup, bank, {"test": True})
+    return path
+
+
+@pytest.fixture
+def trained_weights() -> Callable[[Config, Path], Path]:
+    return _trained_weights
