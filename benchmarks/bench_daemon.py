@@ -36,11 +36,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks._machine import describe
 from daemon.config import Config, from_mapping, load
-from daemon.controller import Mode
-from daemon.devices import build_devices
-from daemon.runtime import Daemon, Devices, RunOptions
-from daemon.synthetic import person_for
-from drivers.fake import fakes_from_config
+from daemon.core.controller import Mode
+from daemon.core.runtime import Daemon, Devices, RunOptions
+from daemon.devices.simulated import build_devices, person_for
+from drivers.sim.fakes import fakes_from_config
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -53,7 +52,7 @@ def _start_wire(tmp: Path, base: Config) -> tuple[subprocess.Popen[bytes], Confi
     """`bento-lfd simulate all` in its own process; the configuration that points at it."""
     out = tmp / "sim.toml"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "daemon.cli", "simulate", "all", "--config-out", str(out)],
+        [sys.executable, "-m", "daemon.app.cli", "simulate", "all", "--config-out", str(out)],
         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 60
     while not out.exists():

@@ -26,11 +26,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks._machine import describe
-from drivers.bento import BentoArm
 from drivers.dynamixel import protocol1 as p1
 from drivers.dynamixel import protocol2 as p2
+from drivers.dynamixel.arm import BentoArm
 from drivers.dynamixel.bus import wire_time
-from drivers.sim.servo_bus import ServoBusSimulator
+from drivers.sim.dynamixel.servo_bus import ServoBusSimulator
 
 IDS = range(1, 6)
 # What one tick puts on the wire, per protocol: (request, reply data bytes per servo,

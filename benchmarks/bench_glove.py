@@ -3,7 +3,7 @@
     python benchmarks/bench_glove.py [--minutes 10] [--rate 100] [--sensors 18]
                                      [--time-scale 1] [--seed 0]
 
-The simulator runs in a child process (``drivers.sim.glove_sim.main``), so the CPU cost of
+The simulator runs in a child process (``drivers.sim.cyberglove.glove.main``), so the CPU cost of
 the driver (this process) and of the simulated glove are measured apart. The driver streams
 with record timestamps on, so every record is identified by its place on the glove's
 schedule. Prints records expected (from the schedule) against records received, gaps and
@@ -32,7 +32,8 @@ from benchmarks._machine import describe
 from drivers.cyberglove.driver import CyberGlove
 from drivers.cyberglove.protocol import CLOCK_HZ, period_words
 
-_CHILD = "import sys; from drivers.sim.glove_sim import main; raise SystemExit(main(sys.argv[1:]))"
+_CHILD = ("import sys; from drivers.sim.cyberglove.glove import main; "
+          "raise SystemExit(main(sys.argv[1:]))")
 
 
 async def soak(path: str, args: argparse.Namespace, start_t: float) -> dict:

@@ -17,9 +17,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks._machine import describe
+from daemon.app.synthetic import generate_demonstration
 from daemon.config import Config
-from daemon.learners import setup_from_config
-from daemon.synthetic import generate_demonstration
+from daemon.core.learners import setup_from_config
 from policy.acrl_reference import reference_replay
 from policy.training import Replay, warm_up
 

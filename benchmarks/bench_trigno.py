@@ -2,7 +2,7 @@
 
     python benchmarks/bench_trigno.py [--cpu-seconds 30] [--minutes 10] [--time-scale 1]
 
-The simulated base station runs in a subprocess (``python -m drivers.sim.trigno_server``),
+The simulated base station runs in a subprocess (``python -m drivers.sim.trigno.server``),
 so this process's CPU time is the client's alone: sockets, reassembly, sample clock, the
 wrist-roll filter on the AUX stream and :class:`policy.emg.EmgPipeline` on every sample.
 
@@ -35,7 +35,7 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks._machine import describe  # noqa: E402
 from daemon.config import EmgConfig  # noqa: E402
-from drivers.trigno import SampleAssembler, TrignoEmg  # noqa: E402
+from drivers.trigno.driver import SampleAssembler, TrignoEmg  # noqa: E402
 from policy.emg import EmgNormalisation, EmgPipeline, warm_up  # noqa: E402
 from policy.roll import estimator_for  # noqa: E402
 
@@ -45,7 +45,7 @@ COUNTER = 16
 def start_simulator(time_scale: float, seed: int) -> tuple[subprocess.Popen[str], dict[str, int]]:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     proc = subprocess.Popen(
-        [sys.executable, "-m", "drivers.sim.trigno_server", "--seed", str(seed),
+        [sys.executable, "-m", "drivers.sim.trigno.server", "--seed", str(seed),
          "--counter-slot", str(COUNTER), "--time-scale", str(time_scale)],
         cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True)
     assert proc.stdout is not None

@@ -16,9 +16,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks._machine import describe
+from daemon.app.synthetic import generate_demonstration
 from daemon.config import Config
-from daemon.learners import setup_from_config
-from daemon.synthetic import generate_demonstration
+from daemon.core.learners import setup_from_config
 from policy.evaluation import evaluate
 from policy.training import Replay, train, warm_up
 

@@ -48,7 +48,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from daemon.config import Config, dump_toml, from_mapping  # noqa: E402
-from daemon.devices import WireSimulators  # noqa: E402
+from daemon.devices.simulated import WireSimulators  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -146,7 +146,7 @@ def _config_text(base: Config, variant: str) -> str:
 
 
 async def _query(path: Path, request: dict[str, Any]) -> dict[str, Any]:
-    from daemon.status import StatusUnavailable, query
+    from daemon.core.status_server import StatusUnavailable, query
 
     try:
         return await query(path, request, timeout=10.0)
@@ -229,7 +229,7 @@ def _check_recording(rec: Path, cfg: Config, summary: dict[str, Any],
                      injected: Injected) -> dict[str, Any]:
     import numpy as np
 
-    from daemon.recorder import read_session
+    from daemon.recording.recorder import read_session
 
     session = read_session(rec)
     t = session.streams["tick"]
@@ -279,7 +279,7 @@ async def _soak(sched: Schedule, tmp: Path, seed: int, priority: int = 0) -> dic
     sock = tmp / "state" / "status.sock"
     env = {k: v for k, v in os.environ.items() if k not in ("RUNTIME_DIRECTORY",
                                                             "NOTIFY_SOCKET")}
-    proc = subprocess.Popen([sys.executable, "-m", "daemon.cli", "run", "--config",
+    proc = subprocess.Popen([sys.executable, "-m", "daemon.app.cli", "run", "--config",
                              str(cfg_path), "--mode", "learn", "--record", str(rec),
                              "--weights", str(tmp / "w.npz"), "--json"],
                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,

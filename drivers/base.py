@@ -20,12 +20,85 @@ import numpy as np
 
 
 class DeviceError(Exception):
-    """A device failed (timeout, disconnection, malformed data, error reply)."""
+    """A device failed. Raise one of the subclasses below: the daemon's supervision
+    dispatches on the type, and `kind` is the short stable name status and events show."""
 
-    def __init__(self, device: str, message: str, *, kind: str = "error") -> None:
+    kind = "error"
+
+    def __init__(self, device: str, message: str) -> None:
         super().__init__(f"{device}: {message}")
         self.device = device
-        self.kind = kind
+
+
+class DeviceTimeout(DeviceError):
+    """No (valid) reply within the time the protocol allows."""
+
+    kind = "timeout"
+
+
+class DeviceDisconnected(DeviceError):
+    """The link is gone: port closed or vanished, connection reset, cable out."""
+
+    kind = "disconnected"
+
+
+class DeviceUnplugged(DeviceDisconnected):
+    """The device reports a part of itself unplugged (a glove from its instrument unit)."""
+
+    kind = "unplugged"
+
+
+class DeviceStale(DeviceError):
+    """The link is open but the data stopped arriving."""
+
+    kind = "stale"
+
+
+class DeviceProtocolError(DeviceError):
+    """Bytes the protocol does not allow, or a reply that does not answer the request."""
+
+    kind = "protocol"
+
+
+class DeviceRefused(DeviceError):
+    """The device answered a request with an error (an error reply, no data)."""
+
+    kind = "refused"
+
+
+class DeviceUnsupported(DeviceRefused):
+    """The device does not implement what was asked of it (an instruction, an object)."""
+
+    kind = "unsupported"
+
+
+class DeviceMismatch(DeviceError):
+    """The device is not set up as the configuration says (ids, slots, modes, settings)."""
+
+    kind = "config"
+
+
+class DeviceReset(DeviceError):
+    """The device restarted or lost its configuration; it must be connected again."""
+
+    kind = "reset"
+
+
+class DeviceFaulted(DeviceError):
+    """The device is in a fault state of its own that stops it."""
+
+    kind = "fault"
+
+
+def error_class(kind: str) -> type[DeviceError]:
+    """The error type of a `kind` name (for fakes and fault injection); unknown: the base."""
+    stack: list[type[DeviceError]] = [DeviceError]
+    while stack:
+        cls = stack.pop()
+        if cls.kind == kind:
+            return cls
+        stack.extend(cls.__subclasses__())
+    return DeviceError
 
 
 @dataclass(frozen=True)

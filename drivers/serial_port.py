@@ -27,11 +27,11 @@ A vanished port
 Unplugging shows up as a failed read (EIO, ENXIO, ...), end of file (a hung-up tty: the
 device node is gone) or a failed write. The port then stops watching the descriptor and
 calls `on_lost(why)` once. `why` is "read failed: <error>", "write failed: <error>" or
-`eof_reason`. The port keeps the `DeviceError(kind="disconnected")` that `on_lost` returns
+`eof_reason`. The port keeps the `DeviceDisconnected` that `on_lost` returns
 (worded by the owner; by default "<name>: <path>: <why>") as `error`: the write that found
 the loss and every later one raises it, and waiters wake. The descriptor stays open until
 `close()`. A port that cannot be opened (no device node, locked by another process, bad
-settings) raises `DeviceError(name, "cannot open <path>: <error>", kind="disconnected")`.
+settings) raises `DeviceDisconnected(name, "cannot open <path>: <error>")`.
 
 `open()` after `close()`, or after a loss, starts afresh. `close()` is idempotent. Neither
 may run concurrently with the other: the owner does its opening and closing in one task.
@@ -48,7 +48,7 @@ from collections.abc import Callable
 
 import serial
 
-from drivers.base import DeviceError
+from drivers.base import DeviceDisconnected, DeviceError
 
 __all__ = ["SerialPort"]
 
@@ -142,7 +142,7 @@ class SerialPort:
         self._write_lock = asyncio.Lock()  # a fresh one: the last may belong to another loop
 
     def _cannot_open(self, exc: BaseException) -> DeviceError:
-        return DeviceError(self.name, f"cannot open {self.path}: {exc}", kind="disconnected")
+        return DeviceDisconnected(self.name, f"cannot open {self.path}: {exc}")
 
     def _open_serial(self) -> serial.Serial:
         """Worker thread: open and set up the port; closed again if any step fails."""
@@ -252,13 +252,13 @@ class SerialPort:
 
     def _default_lost(self, why: str) -> DeviceError:
         log.warning("%s: %s vanished (%s)", self.name, self.path, why)
-        return DeviceError(self.name, f"{self.path}: {why}", kind="disconnected")
+        return DeviceDisconnected(self.name, f"{self.path}: {why}")
 
     def _live_fd(self) -> int:
         if self.error is not None:
             raise self.error
         if self._fd is None:
-            raise DeviceError(self.name, f"{self.path} is not open", kind="disconnected")
+            raise DeviceDisconnected(self.name, f"{self.path} is not open")
         return self._fd
 
     # -- sending -----------------------------------------------------------------------------
@@ -267,7 +267,7 @@ class SerialPort:
         """Write all of `data`, after any write already in progress.
 
         Raises `TimeoutError` if the port takes no byte for `timeout` seconds, `error` if
-        it vanishes, and `DeviceError(kind="disconnected")` if it is (or gets) closed.
+        it vanishes, and `DeviceDisconnected` if it is (or gets) closed.
         """
         view = memoryview(data)
         async with self._write_lock:  # no await when uncontended

@@ -18,7 +18,7 @@ Members (all stored uncompressed, ZIP method 0; member order is not significant)
     "bento-lfd-weights"``, ``"version": 1`` and, alongside them, every key of the metadata
     the caller saved (joint names, tile-coder and hash parameters, normalisation ranges,
     hyper-parameters, update form, the learning tick and action hold, training summary, ...;
-    ``daemon/learners.py`` refuses a file whose values differ from the configuration's).
+    ``daemon/core/learners.py`` refuses a file whose values differ from the configuration's).
     JSON values only: objects with string keys, arrays, strings, finite numbers,
     ``true``/``false``, ``null``. The writer
     emits it canonically (keys sorted, no whitespace, non-ASCII kept as UTF-8), but the

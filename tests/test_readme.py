@@ -45,7 +45,7 @@ def test_version_matches_the_package_metadata() -> None:
     import sys
     from importlib import metadata
 
-    out = subprocess.run([sys.executable, "-m", "daemon.cli", "--version"], cwd=ROOT,
+    out = subprocess.run([sys.executable, "-m", "daemon.app.cli", "--version"], cwd=ROOT,
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     version = metadata.version("bento-lfd")

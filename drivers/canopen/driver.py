@@ -35,7 +35,7 @@ Start-up (`connect`)
    it is an abort-connection event in itself on drives that react only to NMT changes, and
    a stopped node obeys nothing but NMT, so a stalled controller that comes back cannot
    drive it with stale PDOs or SDOs. A drive that refuses either (an SDO abort, or a value
-   that does not read back) stops the connect with a `DeviceError(kind="config")` naming
+   that does not read back) stops the connect with a `DeviceMismatch` naming
    the node and the object, unless `accept_no_loss_reaction` (a bench only): then it is
    logged as a warning and shown in `drive_states()`.
 4. NMT *start*; every node must report OPERATIONAL in its heartbeat.
@@ -45,7 +45,7 @@ Per tick
 `read()` sends the controller's own heartbeat and one SYNC, then waits (`pdo_timeout_s`)
 for every node's TPDO1 and TPDO2 of that SYNC. `command()` sends one RPDO1 per node. A
 node that misses the SYNC reads NaN this tick (the gate stops its joint); no node at all
-raises `DeviceError(kind="timeout")`.
+raises `DeviceTimeout`.
 
 Torque
 ------
@@ -76,7 +76,7 @@ timeout         no PDO reply to this tick's SYNC (position NaN)
 =============== =======================================================================
 
 A node's boot-up message while configured (it reset: its PDO layout is gone) raises
-`DeviceError(kind="reset")`; the daemon latches it and connects again. `clear_faults()`
+`DeviceReset`; the daemon latches it and connects again. `clear_faults()`
 sends a fault reset (a rising edge of controlword bit 7) to drives in FAULT, NMT start to
 nodes that left OPERATIONAL, and re-enables the drives that should be enabled.
 
@@ -102,7 +102,18 @@ from typing import Any
 import can
 import numpy as np
 
-from drivers.base import ArmReading, DeviceError, DeviceFault, LoopLock, fault_changes
+from drivers.base import (
+    ArmReading,
+    DeviceDisconnected,
+    DeviceError,
+    DeviceFault,
+    DeviceFaulted,
+    DeviceMismatch,
+    DeviceReset,
+    DeviceTimeout,
+    LoopLock,
+    fault_changes,
+)
 from drivers.canopen import cia402, protocol
 from drivers.canopen.cia402 import DriveState
 from drivers.canopen.protocol import Frame, NmtCommand, NmtState
@@ -123,11 +134,17 @@ _LOSS_HINT = (": without it a drive may keep moving when this controller dies "
               "(arm.accept_no_loss_reaction = true connects anyway, for a bench only)")
 
 
-class SdoRefused(DeviceError):
+class ModeMismatch(DeviceMismatch):
+    """A drive is not in the mode of operation this driver set (profile velocity)."""
+
+    kind = "mode"
+
+
+class SdoRefused(DeviceMismatch):
     """A drive answered an SDO request with an abort (`code`)."""
 
     def __init__(self, message: str, code: int) -> None:
-        super().__init__(_DEVICE, message, kind="config")
+        super().__init__(_DEVICE, message)
         self.code = code
 
 
@@ -332,13 +349,12 @@ class CanArm:
     def _send(self, frame: Frame) -> None:
         bus = self._bus
         if bus is None:
-            raise DeviceError(_DEVICE, "the CAN bus is not open", kind="disconnected")
+            raise DeviceDisconnected(_DEVICE, "the CAN bus is not open")
         msg = can.Message(arbitration_id=frame.cob_id, data=frame.data, is_extended_id=False)
         try:
             bus.send(msg, timeout=0)  # never block the loop: a full queue is an error
         except can.CanError as exc:
-            raise DeviceError(_DEVICE, f"CAN send on {self.channel} failed: {exc}",
-                              kind="disconnected") from exc
+            raise DeviceDisconnected(_DEVICE, f"CAN send on {self.channel} failed: {exc}") from exc
         self.counters["frames_out"] += 1
 
     def _on_message(self, msg: can.Message) -> None:
@@ -451,25 +467,25 @@ class CanArm:
                 raise SdoRefused(f"{node.label}: {what} {obj} refused: SDO abort "
                                  f"{protocol.abort_message(reply.code)}", reply.code)
             return reply
-        raise DeviceError(_DEVICE, f"{node.label}: no SDO reply to {what} "
+        raise DeviceTimeout(_DEVICE, f"{node.label}: no SDO reply to {what} "
                           f"{self._object(index, sub, name)} within "
-                          f"{self.sdo_timeout_s * 1e3:.0f} ms", kind="timeout")
+                          f"{self.sdo_timeout_s * 1e3:.0f} ms")
 
     async def _write(self, node: _Node, index: int, sub: int, value: int, size: int,
                      name: str | None = None) -> None:
         frame = protocol.sdo_download(node.joint.node, index, sub, value, size)
         reply = await self._sdo(node, frame, index, sub, "write", name)
         if reply.kind != "download_ack":
-            raise DeviceError(_DEVICE, f"{node.label}: write {self._object(index, sub, name)} "
-                              f"got an upload reply", kind="config")
+            raise DeviceMismatch(_DEVICE, f"{node.label}: write {self._object(index, sub, name)} "
+                              f"got an upload reply")
 
     async def _read_object(self, node: _Node, index: int, sub: int,
                            signed: bool = False, name: str | None = None) -> int:
         reply = await self._sdo(node, protocol.sdo_upload(node.joint.node, index, sub),
                                 index, sub, "read", name)
         if reply.kind != "upload":
-            raise DeviceError(_DEVICE, f"{node.label}: read {self._object(index, sub, name)} "
-                              f"got a download acknowledgement", kind="config")
+            raise DeviceMismatch(_DEVICE, f"{node.label}: read {self._object(index, sub, name)} "
+                              f"got a download acknowledgement")
         return protocol.int_from(reply.data, signed)
 
     async def _write_read_back(self, node: _Node, index: int, sub: int, value: int,
@@ -497,8 +513,8 @@ class CanArm:
             try:
                 self._bus = await asyncio.to_thread(self._open_bus)
             except (can.CanError, OSError, ValueError) as exc:
-                raise DeviceError(_DEVICE, f"cannot open CAN {self.interface} channel "
-                                  f"{self.channel!r}: {exc}", kind="disconnected") from exc
+                raise DeviceDisconnected(_DEVICE, f"cannot open CAN {self.interface} channel "
+                                  f"{self.channel!r}: {exc}") from exc
             self._notifier = can.Notifier(self._bus, [self._on_message], timeout=0.05,
                                           loop=self._loop)
             try:
@@ -522,10 +538,9 @@ class CanArm:
         if not await self._wait_until(lambda: all(n.booted for n in self._nodes),
                                       self.boot_timeout_s):
             missing = ", ".join(n.label for n in self._nodes if not n.booted)
-            raise DeviceError(_DEVICE, f"no boot-up message from {missing} within "
+            raise DeviceTimeout(_DEVICE, f"no boot-up message from {missing} within "
                               f"{self.boot_timeout_s:g} s of NMT reset communication (is it "
-                              f"powered, on {self.channel}, with that node id?)",
-                              kind="timeout")
+                              f"powered, on {self.channel}, with that node id?)")
         # Every node to the end (no cancelling the others at the first error), then one
         # error naming every node that failed: the daemon shows it as the arm's fault.
         results = await asyncio.gather(*(self._configure(n) for n in self._nodes),
@@ -538,8 +553,7 @@ class CanArm:
             texts = [str(e).removeprefix(f"{_DEVICE}: ") for e in errors]
             hint = any(t.endswith(_LOSS_HINT) for t in texts)
             text = "; ".join(t.removesuffix(_LOSS_HINT) for t in texts)
-            raise DeviceError(_DEVICE, text + (_LOSS_HINT if hint else ""),
-                              kind=errors[0].kind)
+            raise type(errors[0])(_DEVICE, text + (_LOSS_HINT if hint else ""))
         for n in self._nodes:
             self._send(protocol.nmt(NmtCommand.START, n.joint.node))
         self._send_heartbeat()
@@ -548,8 +562,7 @@ class CanArm:
                 max(self.boot_timeout_s, 3 * self.heartbeat_period_s)):
             late = ", ".join(f"{n.label} ({n.nmt.name.lower() if n.nmt else 'silent'})"
                              for n in self._nodes if n.nmt is not NmtState.OPERATIONAL)
-            raise DeviceError(_DEVICE, f"not operational after NMT start: {late}",
-                              kind="timeout")
+            raise DeviceTimeout(_DEVICE, f"not operational after NMT start: {late}")
         for n in self._nodes:
             n.configured = True
         log.info("arm: %d CANopen drive(s) operational on %s %s", len(self._nodes),
@@ -559,14 +572,14 @@ class CanArm:
         j = n.joint
         device_type = await self._read_object(n, cia402.DEVICE_TYPE, 0)
         if device_type & 0xFFFF != 402:
-            raise DeviceError(_DEVICE, f"{n.label}: device type 0x{device_type:08X} is not a "
-                              f"CiA 402 drive", kind="config")
+            raise DeviceMismatch(_DEVICE, f"{n.label}: device type 0x{device_type:08X} is not a "
+                              f"CiA 402 drive")
         await self._write(n, cia402.TARGET_VELOCITY, 0, 0, 4)
         await self._write(n, cia402.MODES_OF_OPERATION, 0, cia402.PROFILE_VELOCITY_MODE, 1)
         mode = await self._read_object(n, cia402.MODES_DISPLAY, 0, signed=True)
         if mode != cia402.PROFILE_VELOCITY_MODE:
-            raise DeviceError(_DEVICE, f"{n.label}: modes of operation display reads {mode}, "
-                              f"not profile velocity (3)", kind="mode")
+            raise ModeMismatch(_DEVICE, f"{n.label}: modes of operation display reads {mode}, "
+                              f"not profile velocity (3)")
         accel = max(1, round(self.acceleration * j.counts_per_rad))
         qstop = max(1, round(self.quick_stop_deceleration * j.counts_per_rad))
         lo, hi = j.limit_counts()
@@ -586,7 +599,7 @@ class CanArm:
                                               "consumer heartbeat time",
                                               f"watch node {self.controller_node_id}")
         if problem:  # without it the drive never notices that the controller is gone
-            raise DeviceError(_DEVICE, problem, kind="config")
+            raise DeviceMismatch(_DEVICE, problem)
         await self._configure_loss_reaction(n)
 
     async def _configure_loss_reaction(self, n: _Node) -> None:
@@ -611,7 +624,7 @@ class CanArm:
             log.warning("%s (arm.accept_no_loss_reaction: connecting anyway; this drive may "
                         "keep moving when the controller dies)", text)
             return
-        raise DeviceError(_DEVICE, text + _LOSS_HINT, kind="config")
+        raise DeviceMismatch(_DEVICE, text + _LOSS_HINT)
 
     async def close(self) -> None:
         async with self._lock:
@@ -635,7 +648,7 @@ class CanArm:
 
     def _check(self) -> None:
         if not self._connected or self._bus is None:
-            raise DeviceError(_DEVICE, "not connected", kind="disconnected")
+            raise DeviceDisconnected(_DEVICE, "not connected")
 
     # -- per tick ----------------------------------------------------------------------------
 
@@ -653,8 +666,8 @@ class CanArm:
         if any(n.reset_seen for n in self._nodes):
             reset = ", ".join(n.label for n in self._nodes if n.reset_seen)
             self._connected = False
-            raise DeviceError(_DEVICE, f"{reset} reset (boot-up message): its configuration "
-                              f"is gone; connecting again", kind="reset")
+            raise DeviceReset(_DEVICE, f"{reset} reset (boot-up message): its configuration "
+                              f"is gone; connecting again")
         self._send_heartbeat()
         self._gen += 1
         gen = self._gen
@@ -681,8 +694,8 @@ class CanArm:
                 self.counters["pdo_misses"] += 1
             n.angle = float(positions[k])
         if fresh == 0:
-            raise DeviceError(_DEVICE, f"no drive answered the SYNC within "
-                              f"{self.pdo_timeout_s * 1e3:.0f} ms", kind="timeout")
+            raise DeviceTimeout(_DEVICE, f"no drive answered the SYNC within "
+                              f"{self.pdo_timeout_s * 1e3:.0f} ms")
         return ArmReading(t, positions, velocities, self._fault_events(t) if publish else ())
 
     def _conditions(self, n: _Node, now: float) -> dict[str, str]:
@@ -789,7 +802,7 @@ class CanArm:
             try:
                 state = cia402.decode_state(sw)
             except protocol.ProtocolError as exc:
-                raise DeviceError(_DEVICE, f"{n.label}: {exc}", kind="config") from None
+                raise DeviceMismatch(_DEVICE, f"{n.label}: {exc}") from None
             if state is DriveState.OPERATION_ENABLED:
                 n.controlword = int(cia402.Command.ENABLE_OPERATION)
                 n.enabled_wanted = True
@@ -808,8 +821,8 @@ class CanArm:
             last = word
             await asyncio.sleep(0)
         state = n.state()
-        raise DeviceError(_DEVICE, f"{n.label}: could not enable operation (still "
-                          f"{state.value if state else 'unknown'})", kind="fault")
+        raise DeviceFaulted(_DEVICE, f"{n.label}: could not enable operation (still "
+                          f"{state.value if state else 'unknown'})")
 
     async def clear_faults(self, joints: Iterable[str] | None = None) -> list[str]:
         """Fault reset and re-enable (see the module docstring); the joints acted on."""

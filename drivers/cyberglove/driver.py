@@ -78,7 +78,15 @@ from typing import Any
 
 import numpy as np
 
-from drivers.base import DeviceError, GloveRecord
+from drivers.base import (
+    DeviceDisconnected,
+    DeviceError,
+    DeviceRefused,
+    DeviceStale,
+    DeviceTimeout,
+    DeviceUnplugged,
+    GloveRecord,
+)
 from drivers.serial_port import SerialPort
 
 from .calibration import Calibration, load_calibration
@@ -127,6 +135,11 @@ BUZZ_PATTERNS: dict[str, tuple[tuple[tuple[int, ...], float], ...]] = {
     "record_stop": ((_PALM, 0.08), (_OFF, 0.08), (_PALM, 0.08)),
     "fault": ((_ALL, 0.30), (_OFF, 0.15), (_ALL, 0.30), (_OFF, 0.15), (_ALL, 0.30)),
 }
+
+
+def _refusal(reply: ErrorReply) -> type[DeviceError]:
+    """The error an error reply means: "g" is the glove unplugged from its instrument unit."""
+    return DeviceUnplugged if reply.code == "g" else DeviceRefused
 
 
 @dataclass(frozen=True)
@@ -281,7 +294,7 @@ class CyberGlove:
         self._queue.clear()
         self._client = GloveClient(RecordLayout(self.n_sensors))
         self._port = self._new_port()  # `port`, `baud`, ... may have changed since
-        await self._port.open()  # DeviceError("cannot open ...", kind="disconnected")
+        await self._port.open()  # DeviceDisconnected("cannot open ...")
         self._logged_conn.clear()
         try:
             await self._write(self._client.send(StopStream()))
@@ -312,7 +325,7 @@ class CyberGlove:
             with contextlib.suppress(DeviceError):
                 self._port.write_nowait(bytes([0x03]))
         await self._port.close()  # wakes readers
-        self._fail_futures(DeviceError(self.name, "closed", kind="disconnected"))
+        self._fail_futures(DeviceDisconnected(self.name, "closed"))
 
     def _new_port(self) -> SerialPort:
         return SerialPort(self.port, self.baud, name=self.name, on_data=self._on_data,
@@ -327,15 +340,15 @@ class CyberGlove:
             if self._error is not None:
                 raise self._error
             if not self._streaming:
-                raise DeviceError(self.name, "not connected", kind="disconnected")
+                raise DeviceDisconnected(self.name, "not connected")
             if self._pausing:  # our own pause, bounded by its deadline: not a stale glove
                 await self._port.wait(self.stale_s)
                 continue
             since = max(self._last_record, self._resumed_at)
             remaining = since + self.stale_s - time.monotonic()
             if remaining <= 0:
-                raise DeviceError(self.name, f"no record for {self.stale_s * 1e3:.0f} ms "
-                                  f"({self.stale_periods:g} sample periods)", kind="stale")
+                raise DeviceStale(self.name, f"no record for {self.stale_s * 1e3:.0f} ms "
+                                  f"({self.stale_periods:g} sample periods)")
             await self._port.wait(remaining)  # woken by every chunk read, a loss, close
 
     # -- CyberTouch ------------------------------------------------------------------------
@@ -571,8 +584,7 @@ class CyberGlove:
                 break
             if now - start > self.drain_timeout_s:
                 raise DeviceError(self.name, f"still sending {self.drain_timeout_s:g} s after "
-                                  f"Ctrl-C: not a CyberGlove, or the baud rate is wrong",
-                                  kind="error")
+                                  f"Ctrl-C: not a CyberGlove, or the baud rate is wrong")
             await asyncio.sleep(self.drain_quiet_s - quiet)
         self._client.reset()  # whatever was in flight is gone; count from here on
         self._futures.clear()
@@ -581,16 +593,15 @@ class CyberGlove:
     async def _configure(self) -> None:
         status = await self._query_byte("G")
         if status != 3:
-            raise DeviceError(self.name, f"glove status {status} (3 = initialised and plugged "
-                              f"in): the glove is not plugged into its interface",
-                              kind="unplugged")
+            raise DeviceUnplugged(self.name, f"glove status {status} (3 = initialised and plugged "
+                              f"in): the glove is not plugged into its interface")
         total = await self._query_byte("S")
         sampled = await self._query_byte("N")
         n = self._want_n or sampled
         if n not in (18, 22) or n > total:
             want = f"glove.sensors = {self._want_n}" if self._want_n else "18 or 22"
             raise DeviceError(self.name, f"the glove has {total} sensors and samples "
-                              f"{sampled}; {want} needed", kind="error")
+                              f"{sampled}; {want} needed")
         if sampled != n:
             await self._set(SetByte("N", n))
         hand = await self._query_optional("R")
@@ -653,8 +664,8 @@ class CyberGlove:
                     self._client.drop_pending()
                 if not self._client.streaming:
                     self._count(self._client.flush())
-                raise DeviceError(self.name, f"no reply to {cmd.encode()!r} within "
-                                  f"{timeout:g} s", kind="timeout") from None
+                raise DeviceTimeout(self.name, f"no reply to {cmd.encode()!r} within "
+                                  f"{timeout:g} s") from None
 
     async def _query(self, letter: str) -> Reply | ErrorReply:
         ev = await self._transact(Query(letter))
@@ -664,8 +675,7 @@ class CyberGlove:
     async def _query_byte(self, letter: str) -> int:
         ev = await self._query(letter)
         if isinstance(ev, ErrorReply):
-            raise DeviceError(self.name, f"?{letter} refused: {ev.meaning}",
-                              kind="unplugged" if ev.code == "g" else "error")
+            raise _refusal(ev)(self.name, f"?{letter} refused: {ev.meaning}")
         return ev.value[0]
 
     async def _query_optional(self, letter: str) -> bytes | None:
@@ -675,8 +685,7 @@ class CyberGlove:
     async def _set(self, cmd: Command) -> None:
         ev = await self._transact(cmd)
         if isinstance(ev, ErrorReply):
-            raise DeviceError(self.name, f"{cmd.encode()!r} refused: {ev.meaning}",
-                              kind="unplugged" if ev.code == "g" else "error")
+            raise _refusal(ev)(self.name, f"{cmd.encode()!r} refused: {ev.meaning}")
 
     # -- I/O -------------------------------------------------------------------------------
 
@@ -684,14 +693,14 @@ class CyberGlove:
         if self._error is not None:
             raise self._error
         if self._port.fd is None:
-            raise DeviceError(self.name, "not connected", kind="disconnected")
+            raise DeviceDisconnected(self.name, "not connected")
 
     async def _write(self, data: bytes) -> None:
         self._check()
         try:
             await self._port.write(data, self.reply_timeout_s)  # a loss raises self._error
         except TimeoutError:
-            raise DeviceError(self.name, "the port does not take data", kind="timeout") from None
+            raise DeviceTimeout(self.name, "the port does not take data") from None
 
     def _on_data(self, data: bytes) -> None:
         """Called by the port for every chunk read (it logs a decoding bug and goes on)."""
@@ -775,14 +784,14 @@ class CyberGlove:
 
     def _fault(self, message: str) -> None:
         if self._error is None:
-            self._error = DeviceError(self.name, message, kind="unplugged")
+            self._error = DeviceUnplugged(self.name, message)
             log.warning("%s: %s", self.name, message)
 
     def _lost(self, why: str) -> DeviceError:
         """The port vanished (it has stopped reading and wakes readers): fail every
         command waiting; the error is what the port raises from now on."""
         if self._error is None or self._error.kind != "disconnected":
-            self._error = DeviceError(self.name, f"{self.port}: {why}", kind="disconnected")
+            self._error = DeviceDisconnected(self.name, f"{self.port}: {why}")
             log.warning("%s: %s", self.name, self._error)
         self._fail_futures(self._error)
         return self._error

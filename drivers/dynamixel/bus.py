@@ -43,12 +43,12 @@ rest of the list.
 Failures
 --------
 The port vanishing (USB unplug: `OSError`, `SerialException`, end of file) raises
-`DeviceError(kind="disconnected")` from the pending and every later transaction until
+`DeviceDisconnected` from the pending and every later transaction until
 `open()` succeeds again. A request that gets no reply after its retries raises `BusTimeout`
-(`DeviceError(kind="timeout")`); `group_read` instead returns what it got and lists the
+(`DeviceTimeout`); `group_read` instead returns what it got and lists the
 missing servos. Error bits in a status packet are not failures of the bus: the packets are
 returned and the caller looks at them, except that `read` raises `ReadRefused`
-(`DeviceError(kind="refused")`) when the reply carries an error and no data (e.g. the
+(`DeviceRefused`) when the reply carries an error and no data (e.g. the
 Protocol 2.0 Access Error for an undefined address), since there is nothing to return.
 
 Group reads of one servo
@@ -70,7 +70,13 @@ from typing import Any
 
 import serial
 
-from drivers.base import DeviceError
+from drivers.base import (
+    DeviceDisconnected,
+    DeviceError,
+    DeviceRefused,
+    DeviceTimeout,
+    DeviceUnsupported,
+)
 from drivers.serial_port import SerialPort
 
 from . import protocol1, protocol2
@@ -162,19 +168,19 @@ class BusStats:
         return asdict(self)
 
 
-class BusTimeout(DeviceError):
+class BusTimeout(DeviceTimeout):
     """No valid reply from `ids` after every retry."""
 
     def __init__(self, device: str, message: str, ids: Sequence[int] = ()) -> None:
-        super().__init__(device, message, kind="timeout")
+        super().__init__(device, message)
         self.ids = tuple(ids)
 
 
-class ReadRefused(DeviceError):
+class ReadRefused(DeviceRefused):
     """A servo answered a Read with an error and no data (`error`: its error byte)."""
 
     def __init__(self, device: str, message: str, servo_id: int, error: int) -> None:
-        super().__init__(device, message, kind="refused")
+        super().__init__(device, message)
         self.ids = (servo_id,)
         self.error = error
 
@@ -286,7 +292,7 @@ class DynamixelBus:
     # -- open / close ------------------------------------------------------------------------
 
     async def open(self) -> None:
-        """Open (or re-open) the port; `DeviceError(kind="disconnected")` if it is absent."""
+        """Open (or re-open) the port; `DeviceDisconnected` if it is absent."""
         await self.close()
         loop = asyncio.get_running_loop()
         self._parser = self._codec.StatusParser()
@@ -332,11 +338,11 @@ class DynamixelBus:
             self.stats.disconnects += 1
             log.warning("%s: %s vanished (%s)", self.name, self.port, why)
         self._lost = f"{self.port} vanished ({why})"
-        return DeviceError(self.name, self._lost, kind="disconnected")
+        return DeviceDisconnected(self.name, self._lost)
 
     def _check_link(self) -> None:
         if self._lost is not None:
-            raise DeviceError(self.name, self._lost, kind="disconnected")
+            raise DeviceDisconnected(self.name, self._lost)
 
     def _drain(self, pending: _Pending | None) -> None:
         """Account for the parsed events; match status packets to `pending`."""
@@ -372,8 +378,7 @@ class DynamixelBus:
         try:
             await self._port.write(data, timeout=1.0)
         except TimeoutError:
-            raise DeviceError(self.name, f"{self.port} does not accept data",
-                              kind="timeout") from None
+            raise DeviceTimeout(self.name, f"{self.port} does not accept data") from None
         finally:
             self.stats.bytes_out += self._port.bytes_out - sent
 
@@ -479,8 +484,7 @@ class DynamixelBus:
         """Protocol 2.0 Reboot: the only way short of a power cycle to clear a latched
         hardware error. The servo is deaf for a while afterwards."""
         if self.protocol != 2:
-            raise DeviceError(self.name, "Protocol 1.0 has no Reboot instruction",
-                              kind="unsupported")
+            raise DeviceUnsupported(self.name, "Protocol 1.0 has no Reboot instruction")
         return await self._single(protocol2.encode_reboot(servo_id), servo_id, 0, 0)
 
     async def sync_write(self, address: int, length: int,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import threading
 from collections.abc import Iterator
@@ -22,3 +23,13 @@ def stop_on_signals() -> Iterator[threading.Event]:
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+
+
+def point_link(link: str | os.PathLike[str], target: str) -> None:
+    """Make `link` a symlink to `target` atomically (a new link renamed over the old one), so a
+    client opening `link` finds either the old target or the new, never nothing."""
+    tmp = f"{os.fspath(link)}.{os.getpid()}.tmp"
+    with contextlib.suppress(FileNotFoundError):
+        os.unlink(tmp)
+    os.symlink(target, tmp)
+    os.replace(tmp, link)

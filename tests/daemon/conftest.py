@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from daemon import learners
 from daemon.config import Config
+from daemon.core import learners
 
 # The in-process daemon helpers (daemon_kit.py) are imported by the tests beside this file.
 sys.path.insert(0, str(Path(__file__).parent))
@@ -17,7 +17,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 def _trained_weights(cfg: Config, path: Path) -> Path:
     """A weights file trained briefly (5 min of experience) on a generated demonstration."""
-    from daemon.synthetic import generate_demonstration
+    from daemon.app.synthetic import generate_demonstration
     from policy.training import Replay, train
 
     setup = learners.setup_from_config(cfg)

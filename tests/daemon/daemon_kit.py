@@ -11,11 +11,11 @@ from typing import Any
 import numpy as np
 
 from daemon.config import Config, from_mapping
-from daemon.controller import Mode
-from daemon.recorder import read_session
-from daemon.runtime import Daemon, Devices, RunOptions
-from daemon.synthetic import person_for
-from drivers.fake import fakes_from_config
+from daemon.core.controller import Mode
+from daemon.core.runtime import Daemon, Devices, RunOptions
+from daemon.devices.simulated import person_for
+from daemon.recording.recorder import read_session
+from drivers.sim.fakes import fakes_from_config
 
 
 def make_cfg(tmp_path: Path, **tables: dict[str, Any]) -> Config:

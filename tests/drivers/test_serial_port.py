@@ -20,7 +20,7 @@ from typing import Any
 import pytest
 
 from drivers import serial_port
-from drivers.base import DeviceError
+from drivers.base import DeviceDisconnected, DeviceError
 from drivers.serial_port import SerialPort
 
 LIMIT = 5.0  # seconds: only a bound against hanging, never a measurement
@@ -72,7 +72,7 @@ class Port:
 
     def _lost(self, why: str) -> DeviceError:
         self.lost.append(why)
-        return DeviceError("dev", f"gone: {why}", kind="disconnected")
+        return DeviceDisconnected("dev", f"gone: {why}")
 
     @property
     def received(self) -> bytes:

@@ -4,9 +4,9 @@ tested on a different 2-minute demonstration (issue "Must show")."""
 import numpy as np
 import pytest
 
+from daemon.app.synthetic import generate_demonstration
 from daemon.config import Config
-from daemon.learners import setup_from_config
-from daemon.synthetic import generate_demonstration
+from daemon.core.learners import setup_from_config
 from policy.evaluation import evaluate
 from policy.training import Replay, train
 

@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from daemon.config import Config
-from daemon.synthetic import target_map
+from daemon.core.inputs import target_map
 
 TM = target_map(Config())
 angle = st.floats(-10, 10, allow_nan=False)
