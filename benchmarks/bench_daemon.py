@@ -37,7 +37,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks._machine import describe
 from daemon.config import Config, from_mapping, load
 from daemon.core.controller import Mode
-from daemon.core.runtime import Daemon, Devices, RunOptions
+from daemon.core.runtime import Daemon
+from daemon.core.startup import RunOptions
+from daemon.devices.registry import Devices
 from daemon.devices.simulated import build_devices, person_for
 from drivers.sim.fakes import fakes_from_config
 

@@ -28,8 +28,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks._machine import describe
 from drivers.dynamixel import protocol1 as p1
 from drivers.dynamixel import protocol2 as p2
-from drivers.dynamixel.arm import BentoArm
 from drivers.dynamixel.bus import wire_time
+from drivers.dynamixel.driver import BentoArm
 from drivers.sim.dynamixel.servo_bus import ServoBusSimulator
 
 IDS = range(1, 6)

@@ -35,7 +35,8 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks._machine import describe  # noqa: E402
 from daemon.config import EmgConfig  # noqa: E402
-from drivers.trigno.driver import SampleAssembler, TrignoEmg  # noqa: E402
+from drivers.trigno.data import SampleAssembler  # noqa: E402
+from drivers.trigno.driver import TrignoEmg  # noqa: E402
 from policy.emg import EmgNormalisation, EmgPipeline, warm_up  # noqa: E402
 from policy.roll import estimator_for  # noqa: E402
 

@@ -146,7 +146,7 @@ def _config_text(base: Config, variant: str) -> str:
 
 
 async def _query(path: Path, request: dict[str, Any]) -> dict[str, Any]:
-    from daemon.core.status_server import StatusUnavailable, query
+    from daemon.app.status_client import StatusUnavailable, query
 
     try:
         return await query(path, request, timeout=10.0)
@@ -229,7 +229,7 @@ def _check_recording(rec: Path, cfg: Config, summary: dict[str, Any],
                      injected: Injected) -> dict[str, Any]:
     import numpy as np
 
-    from daemon.recording.recorder import read_session
+    from daemon.recording.reader import read_session
 
     session = read_session(rec)
     t = session.streams["tick"]
@@ -258,6 +258,29 @@ def _check_recording(rec: Path, cfg: Config, summary: dict[str, Any],
     }
 
 
+async def _soak_config(sims: WireSimulators, tmp: Path) -> tuple[Config, Path]:
+    """The wire-level simulators started, and the daemon's config file pointing at them
+    through the ptys' stable links (which survive a simulated unplug)."""
+    import dataclasses
+
+    cfg = await sims.start()
+    cfg = dataclasses.replace(cfg, arm=dataclasses.replace(cfg.arm, port=str(tmp / "arm")),
+                              glove=dataclasses.replace(cfg.glove, port=str(tmp / "glove")))
+    cfg_path = tmp / "soak.toml"
+    cfg_path.write_text(dump_toml(cfg))
+    return cfg, cfg_path
+
+
+def _start_daemon(cfg_path: Path, tmp: Path) -> subprocess.Popen[str]:
+    env = {k: v for k, v in os.environ.items() if k not in ("RUNTIME_DIRECTORY",
+                                                            "NOTIFY_SOCKET")}
+    return subprocess.Popen([sys.executable, "-m", "daemon.app.cli", "run", "--config",
+                             str(cfg_path), "--mode", "learn", "--record", str(tmp / "rec"),
+                             "--weights", str(tmp / "w.npz"), "--json"],
+                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+
+
 async def _soak(sched: Schedule, tmp: Path, seed: int, priority: int = 0) -> dict[str, Any]:
     # The simulated person cannot follow calibration cues from another process: its levels
     # are emg.rest/emg.mvc (the defaults), used as they stand.
@@ -268,22 +291,9 @@ async def _soak(sched: Schedule, tmp: Path, seed: int, priority: int = 0) -> dic
                          "emg": {"uncalibrated": True},
                          "policy": {"checkpoint_s": 30.0}})
     sims = WireSimulators(base, seed, arm_link=tmp / "arm", glove_link=tmp / "glove")
-    cfg = await sims.start()
-    cfg_path = tmp / "soak.toml"
-    import dataclasses
-
-    cfg = dataclasses.replace(cfg, arm=dataclasses.replace(cfg.arm, port=str(tmp / "arm")),
-                              glove=dataclasses.replace(cfg.glove, port=str(tmp / "glove")))
-    cfg_path.write_text(dump_toml(cfg))
-    rec = tmp / "rec"
+    cfg, cfg_path = await _soak_config(sims, tmp)
     sock = tmp / "state" / "status.sock"
-    env = {k: v for k, v in os.environ.items() if k not in ("RUNTIME_DIRECTORY",
-                                                            "NOTIFY_SOCKET")}
-    proc = subprocess.Popen([sys.executable, "-m", "daemon.app.cli", "run", "--config",
-                             str(cfg_path), "--mode", "learn", "--record", str(rec),
-                             "--weights", str(tmp / "w.npz"), "--json"],
-                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+    proc = _start_daemon(cfg_path, tmp)
     # Read the daemon's log all the time, as journald does (a pipe nobody reads fills up).
     log_lines: list[str] = []
     assert proc.stderr is not None
@@ -307,7 +317,13 @@ async def _soak(sched: Schedule, tmp: Path, seed: int, priority: int = 0) -> dic
             if p is not None and p.poll() is None:
                 p.kill()
         await sims.stop()
-    err = "".join(log_lines)
+    return _soak_result(sched, proc, out, "".join(log_lines), client_out, injected, tmp, cfg)
+
+
+def _soak_result(sched: Schedule, proc: subprocess.Popen[str], out: str, err: str,
+                 client_out: str, injected: Injected, tmp: Path, cfg: Config) -> dict[str, Any]:
+    import dataclasses
+
     if proc.returncode != 0 or not out.strip():
         raise SystemExit(f"the daemon exited {proc.returncode}:\n{err[-4000:]}")
     summary = json.loads(out)
@@ -318,11 +334,11 @@ async def _soak(sched: Schedule, tmp: Path, seed: int, priority: int = 0) -> dic
         "summary": summary,
         "requests": requests,
         "injected": dataclasses.asdict(injected),
-        "recording": _check_recording(rec, cfg, summary, injected),
+        "recording": _check_recording(tmp / "rec", cfg, summary, injected),
         "late_ticks": summary["late"],
         "unanswered": requests["unanswered"] + mode_unanswered,
         "tracebacks": err.count("Traceback"),
-        "log_lines": len(log_lines),
+        "log_lines": err.count("\n"),
     }
 
 

@@ -24,7 +24,9 @@ learner renormalises (every ~35 steps): all live entries are synced, E is multip
 and traces below `trace_cutoff` are set to exactly 0.0 and dropped from the live list. Traces
 therefore never become subnormal floats (whose arithmetic is ~30x slower). A bank of L learners
 (joints, or joints x independent runs) shares one set of arrays; the kernels are
-numba-compiled and allocate nothing per step.
+numba-compiled and allocate nothing per step. One learner's tick — the update for the last
+transition, then the policy at the new state — is `step_one`, the one kernel both the
+offline replay (`policy.training`) and the daemon's online learning (`LearnerBank.step`) run.
 """
 
 from __future__ import annotations
@@ -169,6 +171,21 @@ class LearnerBank:
                   self.live_n, self.live_flag, params.vector(), delta)
         return delta
 
+    def step(self, x_old: np.ndarray, x_new: np.ndarray, reward: np.ndarray,
+             action: np.ndarray, mu: np.ndarray, sigma: np.ndarray, params: AcrlParams,
+             learn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One tick of every learner, as the replay runs it (:func:`step_one`): learners in
+        `learn` take the Algorithm 1 step for x_old -> x_new with the held `action` and the
+        `mu`, `sigma` it was drawn from; then every learner's (mu, sigma) at x_new."""
+        new_mu = np.empty(self.n_learners)
+        new_sigma = np.empty(self.n_learners)
+        step_all(np.asarray(learn, dtype=np.bool_), x_old, x_new,
+                 np.asarray(reward, dtype=np.float64), np.asarray(action, dtype=np.float64),
+                 np.asarray(mu, dtype=np.float64), np.asarray(sigma, dtype=np.float64),
+                 self.data, self.scal, self.live_idx, self.live_n, self.live_flag,
+                 params.vector(), new_mu, new_sigma)
+        return new_mu, new_sigma
+
 
 # The small helpers are inlined into their (cached) callers; the step sizes come in as scalars
 # read once per step, which keeps the hot loops free of array loads they do not need.
@@ -304,3 +321,30 @@ def learn_all(mask: np.ndarray, x_old: np.ndarray, x_new: np.ndarray, reward: np
             continue
         delta[k] = learn_one(k, x_old[k], x_new[k], reward[k], action[k], mu[k], sigma[k],
                              data, scal, live_idx, live_n, live_flag, hp)
+
+
+@nb.njit(inline="always")
+def step_one(k: int, x_old: np.ndarray, x_new: np.ndarray, learn: bool, reward: float,
+             action: float, mu: float, sigma: float, data: np.ndarray, scal: np.ndarray,
+             live_idx: np.ndarray, live_n: np.ndarray, live_flag: np.ndarray,
+             hp: np.ndarray) -> tuple[float, float]:
+    """Learner k's tick, the one kernel of the offline replay and the daemon's online update:
+    when `learn`, Algorithm 1's step for the transition x_old -> x_new, paired with the
+    action held over it and the mean and sigma that action was drawn from; then the policy
+    (mu, sigma) at x_new, from which the next action is drawn."""
+    if learn:
+        learn_one(k, x_old, x_new, reward, action, mu, sigma, data, scal, live_idx, live_n,
+                  live_flag, hp)
+    return policy_one(data, scal, k, x_new, hp)
+
+
+@nb.njit(cache=True)
+def step_all(learn: np.ndarray, x_old: np.ndarray, x_new: np.ndarray, reward: np.ndarray,
+             action: np.ndarray, mu: np.ndarray, sigma: np.ndarray, data: np.ndarray,
+             scal: np.ndarray, live_idx: np.ndarray, live_n: np.ndarray,
+             live_flag: np.ndarray, hp: np.ndarray, new_mu: np.ndarray,
+             new_sigma: np.ndarray) -> None:
+    for k in range(x_new.shape[0]):
+        new_mu[k], new_sigma[k] = step_one(k, x_old[k], x_new[k], learn[k], reward[k],
+                                           action[k], mu[k], sigma[k], data, scal, live_idx,
+                                           live_n, live_flag, hp)

@@ -54,7 +54,6 @@ import io
 import math
 import os
 import re
-import tempfile
 import warnings
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -62,6 +61,8 @@ from pathlib import Path
 from typing import NoReturn
 
 import numpy as np
+
+from policy.files import write_atomic
 
 __all__ = ["ANGLE_MARGIN", "REQUIRED_COLUMNS", "VELOCITY_MARGIN", "Demonstration",
            "DemonstrationError", "check_demonstration", "read_csv", "write_csv"]
@@ -174,6 +175,11 @@ def _fail(path: object, column: str | None, line: int | None, problem: str) -> N
     raise DemonstrationError(f"{path}: {where}: {problem}" if where else f"{path}: {problem}")
 
 
+def _first_true(mask: np.ndarray) -> int | None:
+    """Index of the first True in ``mask``, None when there is none."""
+    return int(np.argmax(mask)) if mask.any() else None
+
+
 def _first_problem(cols: Sequence[tuple[str, np.ndarray]], joints: Sequence[str],
                    limits: Mapping[str, tuple[float, float]] | None,
                    velocity_bounds: Mapping[str, float] | None, tick_s: float | None
@@ -181,67 +187,98 @@ def _first_problem(cols: Sequence[tuple[str, np.ndarray]], joints: Sequence[str]
     """The first problem as (column, row index, text), checks in the order the module
     docstring lists them; None when the table is valid."""
     by_name = dict(cols)
-    for name, v in cols:
-        bad = ~np.isfinite(v)
-        if bad.any():
-            i = int(np.argmax(bad))
-            return name, i, f"value {float(v[i])!r} is not finite"
+    problem = _non_finite_problem(cols)
+    if problem is not None:
+        return problem
     t = by_name["t"]
-    dt = np.diff(t)
-    if dt.size and (dt <= 0).any():
-        i = int(np.argmax(dt <= 0)) + 1
-        return "t", i, (f"time {float(t[i])!r} s does not increase (previous row: "
-                        f"{float(t[i - 1])!r} s)")
-    d = by_name["emg_diff"]
-    out = (d < -1.0) | (d > 1.0)
-    if out.any():
-        i = int(np.argmax(out))
-        return "emg_diff", i, f"value {float(d[i])!r} is outside [-1, 1]"
+    dt = np.diff(t)  # only now: the differences of non-finite times would warn
+    problem = _time_order_problem(t, dt) or _emg_range_problem(by_name["emg_diff"])
+    if problem is not None:
+        return problem
     lim = {str(j): _limits(j, v) for j, v in (limits or {}).items()}
+    return (_target_problem(by_name, joints, lim) or _measured_problem(by_name, joints, lim)
+            or _velocity_problem(by_name["elbow_vel"], velocity_bounds)
+            or _tick_problem(dt, tick_s))
+
+
+def _non_finite_problem(cols: Sequence[tuple[str, np.ndarray]]) -> tuple[str, int, str] | None:
+    for name, v in cols:
+        i = _first_true(~np.isfinite(v))
+        if i is not None:
+            return name, i, f"value {float(v[i])!r} is not finite"
+    return None
+
+
+def _time_order_problem(t: np.ndarray, dt: np.ndarray) -> tuple[str, int, str] | None:
+    i = _first_true(dt <= 0) if dt.size else None
+    if i is None:
+        return None
+    i += 1
+    return "t", i, (f"time {float(t[i])!r} s does not increase (previous row: "
+                    f"{float(t[i - 1])!r} s)")
+
+
+def _emg_range_problem(d: np.ndarray) -> tuple[str, int, str] | None:
+    i = _first_true((d < -1.0) | (d > 1.0))
+    return None if i is None else ("emg_diff", i, f"value {float(d[i])!r} is outside [-1, 1]")
+
+
+def _target_problem(by_name: Mapping[str, np.ndarray], joints: Sequence[str],
+                    lim: Mapping[str, tuple[float, float]]) -> tuple[str, int, str] | None:
     for j in joints:
         if j not in lim:
             continue
         lo, hi = lim[j]
         v = by_name[TARGET_PREFIX + j]
-        out = (v < lo) | (v > hi)
-        if out.any():
-            i = int(np.argmax(out))
+        i = _first_true((v < lo) | (v > hi))
+        if i is not None:
             return TARGET_PREFIX + j, i, (f"target {float(v[i])!r} rad is outside the joint "
                                           f"limits [{lo}, {hi}] of {j}")
-    measured = [("elbow", "elbow")] + [(j, j) for j in joints]
-    for column, joint in measured:
+    return None
+
+
+def _measured_problem(by_name: Mapping[str, np.ndarray], joints: Sequence[str],
+                      lim: Mapping[str, tuple[float, float]]) -> tuple[str, int, str] | None:
+    for column, joint in [("elbow", "elbow")] + [(j, j) for j in joints]:
         if joint not in lim or column not in by_name:
             continue
         lo, hi = lim[joint]
         v = by_name[column]
-        out = (v < lo - ANGLE_MARGIN) | (v > hi + ANGLE_MARGIN)
-        if out.any():
-            i = int(np.argmax(out))
+        i = _first_true((v < lo - ANGLE_MARGIN) | (v > hi + ANGLE_MARGIN))
+        if i is not None:
             return column, i, (f"measured angle {float(v[i])!r} rad is outside the joint "
                                f"limits [{lo}, {hi}] of {joint} by more than the "
                                f"{ANGLE_MARGIN} rad a measurement may overshoot")
-    if velocity_bounds and "elbow" in velocity_bounds:
-        bound = float(velocity_bounds["elbow"])
-        if not (math.isfinite(bound) and bound > 0):
-            raise ValueError(f"velocity_bounds['elbow']: must be finite and > 0, got {bound}")
-        allowed = bound * (1.0 + VELOCITY_MARGIN)
-        v = by_name["elbow_vel"]
-        out = np.abs(v) > allowed
-        if out.any():
-            i = int(np.argmax(out))
-            return "elbow_vel", i, (f"measured velocity {float(v[i])!r} rad/s is outside "
-                                    f"±{allowed:g} rad/s (the elbow's velocity bound "
-                                    f"{bound:g} rad/s plus the {VELOCITY_MARGIN:.0%} a "
-                                    f"measurement may overshoot)")
-    if tick_s is not None and dt.size:
-        lo, hi = TICK_TOLERANCE[0] * tick_s, TICK_TOLERANCE[1] * tick_s
-        slack = 1e-9 * tick_s  # times written as k*tick land a rounding error off the edge
-        out = (dt < lo - slack) | (dt > hi + slack)
-        if out.any():
-            i = int(np.argmax(out)) + 1
-            return "t", i, (f"time step {float(dt[i - 1])!r} s is far from the tick "
-                            f"{tick_s} s (allowed {lo:g}..{hi:g} s)")
     return None
+
+
+def _velocity_problem(v: np.ndarray, velocity_bounds: Mapping[str, float] | None
+                      ) -> tuple[str, int, str] | None:
+    if not velocity_bounds or "elbow" not in velocity_bounds:
+        return None
+    bound = float(velocity_bounds["elbow"])
+    if not (math.isfinite(bound) and bound > 0):
+        raise ValueError(f"velocity_bounds['elbow']: must be finite and > 0, got {bound}")
+    allowed = bound * (1.0 + VELOCITY_MARGIN)
+    i = _first_true(np.abs(v) > allowed)
+    if i is None:
+        return None
+    return "elbow_vel", i, (f"measured velocity {float(v[i])!r} rad/s is outside "
+                            f"±{allowed:g} rad/s (the elbow's velocity bound "
+                            f"{bound:g} rad/s plus the {VELOCITY_MARGIN:.0%} a "
+                            f"measurement may overshoot)")
+
+
+def _tick_problem(dt: np.ndarray, tick_s: float | None) -> tuple[str, int, str] | None:
+    if tick_s is None or not dt.size:
+        return None
+    lo, hi = TICK_TOLERANCE[0] * tick_s, TICK_TOLERANCE[1] * tick_s
+    slack = 1e-9 * tick_s  # times written as k*tick land a rounding error off the edge
+    i = _first_true((dt < lo - slack) | (dt > hi + slack))
+    if i is None:
+        return None
+    return "t", i + 1, (f"time step {float(dt[i])!r} s is far from the tick "
+                        f"{tick_s} s (allowed {lo:g}..{hi:g} s)")
 
 
 def _limits(joint: str, value: Sequence[float]) -> tuple[float, float]:
@@ -305,22 +342,8 @@ def read_csv(
     """
     p = Path(path)
     header, header_line = _read_header(p)
-    index: dict[str, int] = {}
-    for k, name in enumerate(header):
-        if not name:
-            _fail(p, f"#{k + 1}", header_line, "empty column name in the header")
-        if name in index:
-            _fail(p, name, header_line, "column name appears twice in the header")
-        index[name] = k
-    if joints is None:
-        joints = [n[len(TARGET_PREFIX):] for n in header
-                  if n.startswith(TARGET_PREFIX) and n != TARGET_PREFIX]
-        if not joints:
-            _fail(p, TARGET_PREFIX + "J", header_line,
-                  "no target column: at least one learned joint is required")
-    else:
-        joints = [str(j) for j in joints]
-        joints = sorted(joints, key=lambda j: index.get(TARGET_PREFIX + j, len(header)))
+    index = _column_index(p, header, header_line)
+    joints = _learned_joints(p, header, header_line, index, joints)
     required = list(REQUIRED_COLUMNS) + [TARGET_PREFIX + j for j in joints]
     for name in required:
         if name not in index:
@@ -344,6 +367,42 @@ def read_csv(
                           tick_s) is None:
             return build(values)
 
+    values, line_arr = _parse_rows(p, header, header_line, index, wanted)
+    _check_values(p, [(n, values[n]) for n in wanted], line_arr, joints, limits,
+                  velocity_bounds, tick_s)
+    return build(values)
+
+
+def _column_index(p: Path, header: Sequence[str], header_line: int) -> dict[str, int]:
+    """Column name → position; an empty or repeated name is an error."""
+    index: dict[str, int] = {}
+    for k, name in enumerate(header):
+        if not name:
+            _fail(p, f"#{k + 1}", header_line, "empty column name in the header")
+        if name in index:
+            _fail(p, name, header_line, "column name appears twice in the header")
+        index[name] = k
+    return index
+
+
+def _learned_joints(p: Path, header: Sequence[str], header_line: int, index: Mapping[str, int],
+                    joints: Sequence[str] | None) -> list[str]:
+    """The requested joints in file column order, or every ``target_*`` column's joint."""
+    if joints is not None:
+        return sorted((str(j) for j in joints),
+                      key=lambda j: index.get(TARGET_PREFIX + j, len(header)))
+    found = [n[len(TARGET_PREFIX):] for n in header
+             if n.startswith(TARGET_PREFIX) and n != TARGET_PREFIX]
+    if not found:
+        _fail(p, TARGET_PREFIX + "J", header_line,
+              "no target column: at least one learned joint is required")
+    return found
+
+
+def _parse_rows(p: Path, header: Sequence[str], header_line: int, index: Mapping[str, int],
+                wanted: Sequence[str]) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The slow path: every row and cell checked, naming the line of the first bad one;
+    the ``wanted`` columns' values and each row's CSV line number."""
     rows, lines = _read_rows(p, header_line)
     if len(rows) == 0:
         raise DemonstrationError(f"{p}: no data rows after the header (line {header_line})")
@@ -358,9 +417,7 @@ def read_csv(
     line_arr = np.asarray(lines, dtype=np.int64)
     cells = list(zip(*rows, strict=True))
     values = {name: _parse_column(p, name, cells[index[name]], line_arr) for name in wanted}
-    _check_values(p, [(n, values[n]) for n in wanted], line_arr, joints, limits,
-                  velocity_bounds, tick_s)
-    return build(values)
+    return values, line_arr
 
 
 @contextlib.contextmanager
@@ -450,22 +507,4 @@ def write_csv(demo: Demonstration, path: str | os.PathLike[str]) -> None:
     text_cols = [list(map(repr, v.tolist())) for _, v in cols]
     body = "\n".join(",".join(r) for r in zip(*text_cols, strict=True))
     text = ",".join(n for n, _ in cols) + "\n" + body + ("\n" if body else "")
-    directory = p.parent if str(p.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{p.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, p)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-    with contextlib.suppress(OSError):  # make the rename itself durable
-        dfd = os.open(directory, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
+    write_atomic(p, text)

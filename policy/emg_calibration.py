@@ -27,24 +27,22 @@ from the same recordings (rest as above, MVC from all contractions) so the file 
 and are listed in ``how["unassigned"]``; the pipeline never reads them.
 
 Loading checks every key and value and the caller's expectations (channel count, tau); every
-failure is a :class:`CalibrationError` whose message starts with the file name and names the
-key or slot.
+failure is an :class:`EmgCalibrationError` whose message starts with the file name and names
+the key or slot.
 
 The procedure (:func:`calibrate`) is a coroutine that awaits only the EMG source's ``read()``
 and the caller's ``prompt()``: no event loop of its own, no sockets. Each instruction starts
 with a ``[cue NAME]`` tag (``rest``, the muscle's name, and ``relax`` when it is over), so a
 program can follow the printed cues as a person follows spoken ones (the simulated person
-does: ``drivers/sim/person.py``).
+does: ``drivers/sim/person/``).
 """
 
 from __future__ import annotations
 
-import contextlib
 import datetime as _dt
 import json
 import math
 import os
-import tempfile
 import time
 from collections.abc import Awaitable, Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -54,12 +52,13 @@ from typing import Any, Protocol
 import numpy as np
 
 from policy.emg import DEFAULT_TAU, EmgNormalisation
+from policy.files import write_atomic
 
 __all__ = [
     "FORMAT",
     "VERSION",
-    "CalibrationError",
     "EmgCalibration",
+    "EmgCalibrationError",
     "calibrate",
     "calibration_document",
     "load_calibration",
@@ -73,7 +72,7 @@ VERSION = 1
 _KEYS = ("format", "version", "channels", "rest", "mvc", "tau", "when", "how")
 
 
-class CalibrationError(ValueError):
+class EmgCalibrationError(ValueError):
     """A calibration file or procedure failed; the message names the file and the problem."""
 
 
@@ -115,23 +114,7 @@ def save_calibration(path: str | os.PathLike[str], normalisation: EmgNormalisati
     p = Path(path)
     text = json.dumps(calibration_document(normalisation, tau=tau, how=how, when=when),
                       indent=2, allow_nan=False) + "\n"
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent or ".")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-    with contextlib.suppress(OSError):
-        dfd = os.open(p.parent or ".", os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
+    write_atomic(p, text)
 
 
 def load_calibration(path: str | os.PathLike[str], *, n_channels: int | None = None,
@@ -142,21 +125,21 @@ def load_calibration(path: str | os.PathLike[str], *, n_channels: int | None = N
     try:
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise CalibrationError(f"{p}: no such file (make one with `bento-lfd calibrate "
+        raise EmgCalibrationError(f"{p}: no such file (make one with `bento-lfd calibrate "
                                f"emg`)") from None
     except (OSError, UnicodeDecodeError) as exc:
-        raise CalibrationError(f"{p}: cannot read: {exc}") from None
+        raise EmgCalibrationError(f"{p}: cannot read: {exc}") from None
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise CalibrationError(f"{p}: not valid JSON (line {exc.lineno}, column "
+        raise EmgCalibrationError(f"{p}: not valid JSON (line {exc.lineno}, column "
                                f"{exc.colno}: {exc.msg})") from None
     cal = parse_calibration(doc, str(p))
     if n_channels is not None and cal.channels != n_channels:
-        raise CalibrationError(f"{p}: calibrated for {cal.channels} channels, the EMG source "
+        raise EmgCalibrationError(f"{p}: calibrated for {cal.channels} channels, the EMG source "
                                f"has {n_channels}")
     if tau is not None and not math.isclose(cal.tau, tau, rel_tol=1e-9, abs_tol=1e-12):
-        raise CalibrationError(f"{p}: calibrated with tau {cal.tau:g} but emg.tau is "
+        raise EmgCalibrationError(f"{p}: calibrated with tau {cal.tau:g} but emg.tau is "
                                f"{tau:g}; the MVC levels depend on tau: recalibrate")
     return cal
 
@@ -168,8 +151,8 @@ def _is_number(v: Any) -> bool:
 def parse_calibration(doc: Any, source: str = "<document>") -> EmgCalibration:
     """Validate a decoded calibration document (every error names ``source`` and the key)."""
 
-    def bad(msg: str) -> CalibrationError:
-        return CalibrationError(f"{source}: {msg}")
+    def bad(msg: str) -> EmgCalibrationError:
+        return EmgCalibrationError(f"{source}: {msg}")
 
     if not isinstance(doc, dict):
         raise bad(f"expected a JSON object, got {type(doc).__name__}")
@@ -242,19 +225,19 @@ def _check_muscles(muscles: Mapping[str, Sequence[int]], n_channels: int) -> dic
     out: dict[str, list[int]] = {}
     seen: dict[int, str] = {}
     if not muscles:
-        raise CalibrationError("calibrate: name at least one muscle and its sensor slots")
+        raise EmgCalibrationError("calibrate: name at least one muscle and its sensor slots")
     for name, slots in muscles.items():
         if not isinstance(name, str) or not name:
-            raise CalibrationError(f"calibrate: muscle name {name!r} is not a name")
+            raise EmgCalibrationError(f"calibrate: muscle name {name!r} is not a name")
         s = [int(v) for v in slots]
         if not s:
-            raise CalibrationError(f"calibrate: {name}: no sensor slot given")
+            raise EmgCalibrationError(f"calibrate: {name}: no sensor slot given")
         for v in s:
             if not 1 <= v <= n_channels:
-                raise CalibrationError(f"calibrate: {name}: slot {v} is outside "
+                raise EmgCalibrationError(f"calibrate: {name}: slot {v} is outside "
                                        f"1..{n_channels}")
             if v in seen:
-                raise CalibrationError(f"calibrate: slot {v} is listed for both "
+                raise EmgCalibrationError(f"calibrate: slot {v} is listed for both "
                                        f"{seen[v]} and {name}")
             seen[v] = name
         out[name] = s
@@ -277,7 +260,7 @@ def normalisation_from_recordings(rest: np.ndarray, contractions: Mapping[str, n
     spec = _check_muscles(muscles, n_ch)
     missing = set(spec) - set(contractions)
     if missing:
-        raise CalibrationError(f"calibrate: no contraction recording for {sorted(missing)}")
+        raise EmgCalibrationError(f"calibrate: no contraction recording for {sorted(missing)}")
     rest_level = np.empty(n_ch)
     mvc_level = np.empty(n_ch)
     assigned = {s - 1: m for m, slots in spec.items() for s in slots}
@@ -299,7 +282,7 @@ def normalisation_from_recordings(rest: np.ndarray, contractions: Mapping[str, n
         r, m = best
         if c in assigned:
             if not m > r * min_ratio or m <= 0:
-                raise CalibrationError(
+                raise EmgCalibrationError(
                     f"calibrate: {assigned[c]} (slot {c + 1}): the contraction level "
                     f"{m:.3g} V is not {min_ratio:g}x the rest level {r:.3g} V; check the "
                     f"electrode and contract harder, then calibrate again")
@@ -346,11 +329,11 @@ async def calibrate(emg_driver: _EmgSource, muscles: Mapping[str, Sequence[int]]
     instruction and returns when the user is ready); recording starts ``settle_s`` later and
     lasts ``seconds``. ``announce(text)``, if given, is told what needs no answer (the final
     ``[cue relax]``). The driver must be connected. If ``report`` is a dict it is filled with
-    the details for the file's ``how``. Raises :class:`CalibrationError` if a muscle's
+    the details for the file's ``how``. Raises :class:`EmgCalibrationError` if a muscle's
     contraction does not stand out from rest; device errors propagate.
     """
     if not (math.isfinite(seconds) and seconds > 0):
-        raise CalibrationError(f"calibrate: seconds must be > 0, got {seconds!r}")
+        raise EmgCalibrationError(f"calibrate: seconds must be > 0, got {seconds!r}")
     spec = _check_muscles(muscles, int(emg_driver.n_channels))
     await prompt(f"[cue rest] Relax both arms completely and keep still for {seconds:g} s "
                  f"(rest).")

@@ -28,7 +28,7 @@ from typing import Any
 import numba as nb
 import numpy as np
 
-from policy.acrl import AcrlParams, LearnerBank, learn_one, policy_one
+from policy.acrl import AcrlParams, LearnerBank, step_one
 from policy.demonstration import Demonstration
 from policy.reactive import reactive_velocity
 from policy.tiles import TileCoder, encode_into, finish_into, prefix_hash_many
@@ -45,12 +45,15 @@ class StateSpace:
 
     def fixed_inputs(self, emg_diff: np.ndarray, elbow: np.ndarray,
                      elbow_vel: np.ndarray) -> np.ndarray:
-        """(T, 3) normalised <emg_diff, elbow, elbow_vel>, clipped to [0, 1]."""
+        """(T, 3) normalised <emg_diff, elbow, elbow_vel>, clipped to [0, 1]; a value that is
+        not finite (a missed reading) sits mid-range, 0.5. The replay and the daemon's
+        per-tick state both come from here."""
         out = np.empty((len(emg_diff), 3))
         out[:, 0] = (np.asarray(emg_diff) - self.emg[0]) / (self.emg[1] - self.emg[0])
         out[:, 1] = (np.asarray(elbow) - self.elbow[0]) / (self.elbow[1] - self.elbow[0])
         out[:, 2] = (np.asarray(elbow_vel) + self.elbow_velocity) / (2 * self.elbow_velocity)
-        np.clip(np.nan_to_num(out, nan=0.5), 0.0, 1.0, out=out)
+        out[~np.isfinite(out)] = 0.5
+        np.clip(out, 0.0, 1.0, out=out)
         return out
 
     def describe(self) -> dict[str, Any]:
@@ -116,12 +119,10 @@ def _replay(fixed: np.ndarray, prefix: np.ndarray, targets: np.ndarray, lo: np.n
             # The recorded inputs' share of the hash was computed once per row (`prefix`).
             x_last[0] = (p - lo[k]) / (hi[k] - lo[k])
             finish_into(prefix[nxt], x_last, 3, offsets, scale, starts, x_new)
-            if learn:
-                learn_one(k, feats[k], x_new, -err, action[k], act_mu[k], act_sigma[k], data, scal,
-                          live_idx, live_n, live_flag, hp)
+            mu[k], sigma[k] = step_one(k, feats[k], x_new, learn, -err, action[k], act_mu[k],
+                                       act_sigma[k], data, scal, live_idx, live_n, live_flag, hp)
             for q in range(x_new.shape[0]):
                 feats[k, q] = x_new[q]
-            mu[k], sigma[k] = policy_one(data, scal, k, x_new, hp)
         hold_left = hold - (dt - seg1) if draw else hold_left - dt
         row = nxt
     st_row[0] = row
@@ -322,4 +323,5 @@ def warm_up() -> None:
     reward = np.where(np.ones(1, dtype=bool), -1.0, 0.0)
     bank.update(feats, feats, reward, mu.copy(), mu, sigma, params,
                 mask=np.ones(1, dtype=bool))
+    bank.step(feats, feats, reward, mu.copy(), mu, sigma, params, learn=np.ones(1, dtype=bool))
     bank.reset_traces(params)

@@ -65,23 +65,20 @@ metadata give the same bytes.
 
 from __future__ import annotations
 
-import contextlib
-import errno
 import hashlib
 import hmac
 import io
 import json
 import math
-import os
 import re
-import stat
-import tempfile
 import zipfile
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from policy.files import write_atomic
 
 __all__ = ["FORMAT", "SUPPORTED_VERSIONS", "VERSION", "WeightsError", "load_weights",
            "save_weights"]
@@ -100,7 +97,6 @@ _DIGEST_LEN = 64  # hex digits of a SHA-256
 _ZIP_MAGIC = b"PK\x03\x04"
 # The earliest date a ZIP header can hold; fixed so that saving is reproducible.
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
-_NEW_FILE_MODE = 0o644
 
 
 class WeightsError(ValueError):
@@ -130,7 +126,7 @@ def save_weights(path: str | Path, arrays: Mapping[str, np.ndarray], meta: Mappi
     members = {name: _npy_bytes(a) for name, a in checked.items()}
     members[_META] = _npy_bytes(_u8(meta_bytes))
     members[_CHECKSUM] = _npy_bytes(_u8(_content_checksum(meta_bytes, checked).encode("ascii")))
-    _write_atomic(Path(path), _pack(members))
+    write_atomic(Path(path), _pack(members))
 
 
 def _check_arrays(arrays: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -264,43 +260,6 @@ def _seal(data: bytes) -> bytes:
     """Replace the last 64 bytes of ``data`` with the hex SHA-256 of everything before."""
     body = data[:-_DIGEST_LEN]
     return body + hashlib.sha256(body).hexdigest().encode("ascii")
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    directory = path.parent
-    try:
-        mode = stat.S_IMODE(os.stat(path).st_mode)  # keep the permissions of a file replaced
-    except OSError:
-        mode = _NEW_FILE_MODE
-    # Same directory, so os.replace is a rename within one filesystem: readers see either
-    # the old file or the new one, never a partial write, even across a power cut.
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp_name, mode)
-        os.replace(tmp_name, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp_name)
-        raise
-    _fsync_directory(directory)
-
-
-def _fsync_directory(directory: Path) -> None:
-    # Makes the rename itself durable. Not possible on Windows; some filesystems refuse it.
-    if os.name != "posix":
-        return
-    fd = os.open(directory, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    except OSError as e:
-        if e.errno not in (errno.EINVAL, errno.ENOTSUP):
-            raise
-    finally:
-        os.close(fd)
 
 
 # --------------------------------------------------------------------------- loading

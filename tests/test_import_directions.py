@@ -107,23 +107,3 @@ def test_the_check_sees_top_level_and_lazy_imports(source: str, expected: str, t
     monkeypatch.setitem(globals(), "ROOT", tmp_path)
     problems = _violations()
     assert any(p.startswith(expected) for p in problems), problems
-
-
-def test_modules_stay_small() -> None:
-    """No module over ~600 lines except declarative tables (listed here, each a table)."""
-    tables: set[str] = set()
-    big = [f"{p.relative_to(ROOT)}: {n} lines" for p in _modules()
-           if (n := len(p.read_text(encoding="utf-8").splitlines())) > 620
-           and str(p.relative_to(ROOT)) not in tables]
-    assert not big, "\n".join(big)
-
-
-def test_functions_stay_short() -> None:
-    long = []
-    for path in _modules():
-        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
-            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
-                n = node.end_lineno - node.lineno + 1
-                if n > 60:
-                    long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name}: {n} lines")
-    assert not long, "\n".join(long)

@@ -19,7 +19,7 @@ from typing import Any
 
 from daemon.config import Config
 from policy.emg import EmgNormalisation
-from policy.emg_calibration import CalibrationError, calibrate
+from policy.emg_calibration import EmgCalibrationError, calibrate
 
 __all__ = ["HOLD_S", "PREPARE_S", "check_timing", "levels_table", "run_calibration"]
 
@@ -56,8 +56,8 @@ async def run_calibration(emg: Any, cfg: Config, *, timed: bool, say: Callable[[
         try:
             await asyncio.to_thread(input, f"{text}  [Enter when ready] ")
         except EOFError:
-            raise CalibrationError("calibrate emg: stdin closed before Enter; use --timed to "
-                                   "run without a keyboard") from None
+            raise EmgCalibrationError("calibrate emg: stdin closed before Enter; use --timed "
+                                      "to run without a keyboard") from None
 
     async def countdown(text: str) -> None:
         say(f"{text} Recording starts in {prepare_s:g} s.")

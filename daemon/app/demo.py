@@ -30,13 +30,16 @@ from typing import Any
 
 import numpy as np
 
+from daemon.app.progress import ProgressBar
 from daemon.config import Config
 from daemon.core import learners
 from daemon.core.controller import Mode
-from daemon.core.runtime import Daemon, RunOptions
+from daemon.core.runtime import Daemon
+from daemon.core.startup import RunOptions
 from daemon.recording.export import demonstration_checks, demonstration_from_recording
+from policy.demonstration import Demonstration
 from policy.emg_calibration import load_calibration, save_calibration
-from policy.training import Replay, reactive_replay, train, warm_up
+from policy.training import Replay, TrainingResult, reactive_replay, train, warm_up
 
 # A factory of (configuration, devices) contexts: the wire-level simulators by default.
 RigFactory = Callable[[Config, int], Any]
@@ -83,11 +86,10 @@ class DemoResult:
 
 
 class Reporter:
-    """Phase lines and a time bar on stderr (a terminal only for the bar)."""
+    """Phase lines on stderr, and a progress bar (on a terminal only) for each phase."""
 
     def __init__(self, enabled: bool) -> None:
         self.enabled = enabled
-        self.tty = enabled and sys.stderr.isatty()
         self.t0 = time.perf_counter()
 
     def phase(self, text: str) -> None:
@@ -95,30 +97,45 @@ class Reporter:
             sys.stderr.write(f"[{time.perf_counter() - self.t0:6.1f} s] {text}\n")
             sys.stderr.flush()
 
-    def bar(self, label: str, done: float, total: float) -> None:
-        if not self.tty:
-            return
-        frac = min(1.0, done / total) if total else 1.0
-        sys.stderr.write(f"\r  {label} [{'#' * int(frac * 30):<30}] {frac * 100:5.1f}%")
-        if frac >= 1.0:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
+    def bar(self, label: str) -> ProgressBar:
+        return ProgressBar(f"  {label}", self.enabled, timed=False)
 
 
-async def _run_phase(make_rig: RigFactory, cfg: Config, seed: int, options: RunOptions,
-                     seconds: float, label: str, rep: Reporter) -> Any:
-    async with make_rig(cfg, seed) as (real_cfg, devices):
+@dataclass
+class _Session:
+    """What every phase of one demo reads, and the wall time each took."""
+
+    cfg: Config
+    out: Path
+    make_rig: RigFactory
+    seed: int
+    rep: Reporter
+    setup: learners.LearnerSetup
+    times: PhaseTimes = field(default_factory=PhaseTimes)
+
+    def demonstration(self, recording: Path) -> tuple[Demonstration, Any]:
+        """The tick-rate table of a recording, and the export's report on it."""
+        limits, bounds = demonstration_checks(self.cfg, self.setup.joints)
+        return demonstration_from_recording(recording, self.setup.joints,
+                                            tick_s=self.setup.tick_s, limits=limits,
+                                            velocity_bounds=bounds)
+
+
+async def _run_phase(s: _Session, seed: int, options: RunOptions, seconds: float,
+                     label: str) -> Any:
+    """The daemon on a fresh rig (the person of `seed`) for `seconds`; its summary."""
+    async with s.make_rig(s.cfg, seed) as (real_cfg, devices):
         daemon = Daemon(real_cfg, devices, options)
-        return await _watch(daemon, seconds, label, rep)
+        return await _watch(daemon, seconds, label, s.rep)
 
 
-async def _calibrate(make_rig: RigFactory, cfg: Config, seed: int, path: Path,
-                     rep: Reporter) -> dict[str, Any]:
+async def _calibrate(s: _Session, path: Path) -> dict[str, Any]:
     """`calibrate emg --timed` against the simulated person; writes `path`, returns what the
     report says about it."""
     from daemon.app.calibrate_emg import run_calibration
 
-    rig = make_rig(cfg, seed)
+    cfg, seed, rep = s.cfg, s.seed, s.rep
+    rig = s.make_rig(cfg, seed)
     async with rig as (real_cfg, devices):
         # The person hears the printed cues (the rig's simulator passes them on).
         ears = getattr(getattr(rig, "sims", None), "trigno", None)
@@ -144,12 +161,13 @@ async def _calibrate(make_rig: RigFactory, cfg: Config, seed: int, path: Path,
 
 async def _watch(daemon: Daemon, seconds: float, label: str, rep: Reporter) -> Any:
     task = asyncio.create_task(daemon.run())
+    bar = rep.bar(label)
     t0 = time.perf_counter()
     while not task.done():
-        rep.bar(label, time.perf_counter() - t0, seconds)
+        bar(time.perf_counter() - t0, seconds)
         with contextlib.suppress(TimeoutError):
             await asyncio.wait_for(asyncio.shield(task), 0.5)
-    rep.bar(label, seconds, seconds)
+    bar(seconds, seconds)
     summary = task.result()
     if summary.exit_code != 0:
         raise RuntimeError(f"{label}: the daemon stopped with exit code {summary.exit_code}: "
@@ -157,98 +175,129 @@ async def _watch(daemon: Daemon, seconds: float, label: str, rep: Reporter) -> A
     return summary
 
 
-def run_demo(cfg: Config, out: Path, make_rig: RigFactory, *, record_s: float = 120.0,
-             deploy_s: float = 60.0, minutes: float = 45.0, seed: int = 0,
-             progress: bool = True, plots: bool = True) -> DemoResult:
-    out.mkdir(parents=True, exist_ok=True)
-    cfg = dataclasses.replace(cfg, daemon=dataclasses.replace(
-        cfg.daemon, state_dir=str(out / "state"), event_loop="asyncio"))
-    rep = Reporter(progress)
-    setup = learners.setup_from_config(cfg)
-    times = PhaseTimes()
-    warm_up()
-
-    # Calibration, as a clinician does before anything moves.
-    cal_path = out / "emg-calibration.json"
-    rep.phase("Calibrating the EMG: `bento-lfd calibrate emg --timed` with the simulated "
-              "person (rest, then a maximal contraction of each muscle)")
+def _calibration_phase(s: _Session) -> tuple[dict[str, Any], Path]:
+    """The EMG calibration, as a clinician does before anything moves; afterwards the
+    session's configuration names the file it wrote."""
+    cal_path = s.out / "emg-calibration.json"
+    s.rep.phase("Calibrating the EMG: `bento-lfd calibrate emg --timed` with the simulated "
+                "person (rest, then a maximal contraction of each muscle)")
     t = time.perf_counter()
-    calibration = asyncio.run(_calibrate(make_rig, cfg, seed, cal_path, rep))
-    times.calibrate_s = time.perf_counter() - t
-    cfg = dataclasses.replace(cfg, emg=dataclasses.replace(cfg.emg, calibration=str(cal_path)))
+    calibration = asyncio.run(_calibrate(s, cal_path))
+    s.times.calibrate_s = time.perf_counter() - t
+    s.cfg = dataclasses.replace(s.cfg, emg=dataclasses.replace(s.cfg.emg,
+                                                               calibration=str(cal_path)))
+    return calibration, cal_path
 
-    # Phase I: record a demonstration.
-    rec1 = out / "phase1-recording"
-    rep.phase(f"Phase I: recording a {record_s:g} s demonstration by the virtual person "
-              "(elbow by EMG, wrist and hand teleoperated)")
+
+def _record_phase(s: _Session, record_s: float) -> tuple[Path, Demonstration]:
+    """Phase I: the daemon in record mode while the virtual person demonstrates."""
+    rec1 = s.out / "phase1-recording"
+    s.rep.phase(f"Phase I: recording a {record_s:g} s demonstration by the virtual person "
+                "(elbow by EMG, wrist and hand teleoperated)")
     t = time.perf_counter()
-    asyncio.run(_run_phase(make_rig, cfg, seed, RunOptions(mode=Mode.RECORD,
-                                                           duration_s=record_s,
-                                                           record_dir=rec1),
-                           record_s, "recording", rep))
-    times.record_s = time.perf_counter() - t
-    limits, bounds = demonstration_checks(cfg, setup.joints)
-    demo, export = demonstration_from_recording(rec1, setup.joints, tick_s=setup.tick_s,
-                                                limits=limits, velocity_bounds=bounds)
-    rep.phase(f"  {export}")
+    asyncio.run(_run_phase(s, s.seed, RunOptions(mode=Mode.RECORD, duration_s=record_s,
+                                                 record_dir=rec1), record_s, "recording"))
+    s.times.record_s = time.perf_counter() - t
+    demo, export = s.demonstration(rec1)
+    s.rep.phase(f"  {export}")
+    return rec1, demo
 
-    # Phase II: learn offline.
-    rep.phase(f"Phase II: training {minutes:g} min of experience on it")
+
+def _train_phase(s: _Session, demo: Demonstration, rec1: Path, minutes: float
+                 ) -> tuple[TrainingResult, dict[str, Any], Path]:
+    """Phase II: learn offline on the demonstration; saves the weights."""
+    setup = s.setup
+    s.rep.phase(f"Phase II: training {minutes:g} min of experience on it")
     t = time.perf_counter()
     bank = setup.new_bank()
     replay = Replay(demo, setup.joints, setup.space, setup.coder, setup.params, bank,
-                    setup.tick_s, setup.hold_s, setup.bounds, seed=seed)
-    result = train(replay, minutes, cfg.training.window_s,
-                   progress=lambda d, n: rep.bar("training", d, n), keep_trajectory=True)
-    times.train_s = time.perf_counter() - t
-    weights = out / "weights.npz"
+                    setup.tick_s, setup.hold_s, setup.bounds, seed=s.seed)
+    result = train(replay, minutes, s.cfg.training.window_s,
+                   progress=s.rep.bar("training"), keep_trajectory=True)
+    s.times.train_s = time.perf_counter() - t
+    weights = s.out / "weights.npz"
     training = {"ticks": result.ticks, "seconds": result.seconds,
-                "realtime_factor": result.realtime_factor, "seed": seed}
+                "realtime_factor": result.realtime_factor, "seed": s.seed}
     learners.save(weights, setup, bank, {**training, "demonstration": str(rec1)})
-    rep.phase(f"  {result.ticks} ticks in {result.wall_s:.2f} s "
-              f"({result.realtime_factor:,.0f}x real time)")
+    s.rep.phase(f"  {result.ticks} ticks in {result.wall_s:.2f} s "
+                f"({result.realtime_factor:,.0f}x real time)")
+    return result, training, weights
 
-    # Phase III: deploy against a fresh performance of the movement.
-    rec3 = out / "phase3-recording"
-    rep.phase(f"Phase III: deploying the learned policy for {deploy_s:g} s while the person "
-              "moves afresh")
+
+def _deploy_phase(s: _Session, deploy_s: float, weights: Path
+                  ) -> tuple[Path, Demonstration, dict[str, float], dict[str, float]]:
+    """Phase III: deploy against a fresh performance of the movement (the next seed); the
+    mean |error| of the deployed policy and of the reactive baseline per joint."""
+    setup = s.setup
+    rec3 = s.out / "phase3-recording"
+    s.rep.phase(f"Phase III: deploying the learned policy for {deploy_s:g} s while the person "
+                "moves afresh")
     t = time.perf_counter()
-    asyncio.run(_run_phase(make_rig, cfg, seed + 1,
+    asyncio.run(_run_phase(s, s.seed + 1,
                            RunOptions(mode=Mode.DEPLOY, duration_s=deploy_s, record_dir=rec3,
-                                      weights=weights), deploy_s, "deploying", rep))
-    times.deploy_s = time.perf_counter() - t
-    test, _ = demonstration_from_recording(rec3, setup.joints, tick_s=setup.tick_s,
-                                           limits=limits, velocity_bounds=bounds)
+                                      weights=weights), deploy_s, "deploying"))
+    s.times.deploy_s = time.perf_counter() - t
+    test, _ = s.demonstration(rec3)
     deployed = {j: float(np.mean(np.abs(test.targets[j] - test.measured[j])))
                 for j in setup.joints}
     base = reactive_replay(test, setup.joints, setup.space.joints, setup.bounds, setup.tick_s)
     n = len(test.t) - 1
     reactive = {j: float(base.errors[:n, k].mean()) for k, j in enumerate(setup.joints)}
-    full = result.curve[:-1] if result.curve.shape[0] > 1 else result.curve
-    first = {j: float(full[0, k, 0]) for k, j in enumerate(setup.joints)}
-    last = {j: float(full[-1, k, 0]) for k, j in enumerate(setup.joints)}
+    return rec3, test, deployed, reactive
 
-    res = DemoResult(out, setup.joints, deployed, reactive, first, last, training,
-                     len(demo.t), len(test.t), times, calibration=calibration)
+
+def _curve_ends(result: TrainingResult, joints: tuple[str, ...]
+                ) -> tuple[dict[str, float], dict[str, float]]:
+    """Mean |error| of the first and last full training windows (a last partial window is
+    left out when there are others)."""
+    full = result.curve[:-1] if result.curve.shape[0] > 1 else result.curve
+    return ({j: float(full[0, k, 0]) for k, j in enumerate(joints)},
+            {j: float(full[-1, k, 0]) for k, j in enumerate(joints)})
+
+
+def _plot(s: _Session, res: DemoResult, demo: Demonstration, result: TrainingResult,
+          test: Demonstration, record_s: float, minutes: float) -> None:
+    from daemon.app.plots import plot_demo_trajectories, plot_learning_curve
+
+    joints = s.setup.joints
+    lc = s.out / "learning_curve.png"
+    plot_learning_curve(result.curve, result.window_s, joints, lc,
+                        reactive=[res.reactive_mae[j] for j in joints],
+                        title=f"Learning curve: {minutes:g} min of experience on a "
+                              f"{record_s:g} s demonstration", total_s=result.seconds)
+    tr = s.out / "trajectories.png"
+    plot_demo_trajectories(demo, result, test, joints, s.setup.tick_s,
+                           s.cfg.training.window_s, tr)
+    res.files.update({"learning_curve": str(lc), "trajectories": str(tr)})
+
+
+def run_demo(cfg: Config, out: Path, make_rig: RigFactory, *, record_s: float = 120.0,
+             deploy_s: float = 60.0, minutes: float = 45.0, seed: int = 0,
+             progress: bool = True, plots: bool = True) -> DemoResult:
+    """Calibrate, record `record_s`, train `minutes`, deploy `deploy_s` on the rigs
+    `make_rig` makes; writes everything into `out` and returns the results."""
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = dataclasses.replace(cfg, daemon=dataclasses.replace(
+        cfg.daemon, state_dir=str(out / "state"), event_loop="asyncio"))
+    s = _Session(cfg, out, make_rig, seed, Reporter(progress), learners.setup_from_config(cfg))
+    warm_up()
+    calibration, cal_path = _calibration_phase(s)
+    rec1, demo = _record_phase(s, record_s)
+    result, training, weights = _train_phase(s, demo, rec1, minutes)
+    rec3, test, deployed, reactive = _deploy_phase(s, deploy_s, weights)
+    first, last = _curve_ends(result, s.setup.joints)
+
+    res = DemoResult(out, s.setup.joints, deployed, reactive, first, last, training,
+                     len(demo.t), len(test.t), s.times, calibration=calibration)
     res.files = {"weights": str(weights), "recording_phase1": str(rec1),
                  "recording_phase3": str(rec3), "emg_calibration": str(cal_path)}
     if plots:
-        from daemon.app.plots import plot_demo_trajectories, plot_learning_curve
-
-        lc = out / "learning_curve.png"
-        plot_learning_curve(result.curve, result.window_s, setup.joints, lc,
-                            reactive=[reactive[j] for j in setup.joints],
-                            title=f"Learning curve: {minutes:g} min of experience on a "
-                                  f"{record_s:g} s demonstration", total_s=result.seconds)
-        tr = out / "trajectories.png"
-        plot_demo_trajectories(demo, result, test, setup.joints, setup.tick_s,
-                               cfg.training.window_s, tr)
-        res.files.update({"learning_curve": str(lc), "trajectories": str(tr)})
+        _plot(s, res, demo, result, test, record_s, minutes)
     report = out / "report.md"
-    report.write_text(render_report(res, cfg, record_s, deploy_s, minutes), encoding="utf-8")
+    report.write_text(render_report(res, s.cfg, record_s, deploy_s, minutes), encoding="utf-8")
     res.files["report"] = str(report)
     (out / "results.json").write_text(json.dumps(res.as_json(), indent=2) + "\n")
-    rep.phase("done")
+    s.rep.phase("done")
     return res
 
 

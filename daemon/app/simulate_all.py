@@ -33,29 +33,18 @@ import asyncio
 import contextlib
 import dataclasses
 import logging
-import os
 import signal
 import sys
 from pathlib import Path
 
 from daemon.config import Config, dump_toml
 from daemon.devices.simulated import WireSimulators
+from policy.files import write_atomic
 
 log = logging.getLogger(__name__)
 
 EMG_HOST = "127.0.0.1"
 PROG = "bento-lfd simulate all"
-
-
-def write_atomically(path: Path, text: str) -> None:
-    """Write `text` to `path` by a rename, so a reader sees the whole file or none."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def locations(sims: WireSimulators, real: Config) -> list[str]:
@@ -105,7 +94,7 @@ async def serve(cfg: Config, *, seed: int = 0, config_out: Path | None = None,
     try:
         if config_out is not None:
             try:
-                write_atomically(config_out, dump_toml(real, _header(seed, cfg)))
+                write_atomic(config_out, dump_toml(real, _header(seed, cfg)))
             except OSError as exc:
                 print(f"{PROG}: --config-out {config_out}: cannot write it ({exc})",
                       file=sys.stderr)

@@ -28,6 +28,8 @@ velocity achieved over the previous tick, targets and measured joint angles. Det
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -39,6 +41,9 @@ from policy.emg import EmgNormalisation, EmgPipeline, elbow_velocity
 from policy.reactive import reactive_velocity
 from policy.targets import TARGET_JOINTS
 
+if TYPE_CHECKING:
+    from drivers.sim.person import VirtualPerson
+
 __all__ = ["generate_demonstration"]
 
 WARM_UP_S = 0.25  # EMG processed before t = 0 so the smoother starts in steady state
@@ -49,14 +54,34 @@ def generate_demonstration(cfg: Config, seconds: float, seed: int,
     """A synthetic Phase I demonstration of ``seconds`` at ``cfg.daemon.tick_s`` per row."""
     seconds = float(seconds)
     emg_rate_hz = float(emg_rate_hz)
+    _check_arguments(cfg, seconds, emg_rate_hz)
+    joints = list(cfg.policy.joints)
+    dt = cfg.daemon.tick_s
+    person = person_for(cfg, seed)
+    n_ticks = math.floor(seconds / dt + 1e-9) + 1
+    t = np.arange(n_ticks) * dt
+    drive = _emg_drive(cfg, person, t, emg_rate_hz)
+    targets = _targets(cfg, person, t, joints)
+    emg_diff, elbow, elbow_vel = _elbow_under_emg(cfg, person, drive, n_ticks)
+    measured = _teleoperated(cfg, joints, targets)
+    return Demonstration(
+        t=t, emg_diff=emg_diff, elbow=elbow, elbow_vel=elbow_vel,
+        targets={j: targets[i] for i, j in enumerate(joints)},
+        measured={j: measured[i] for i, j in enumerate(joints)},
+        source=f"synthetic demonstration (seed {seed}, {seconds:g} s)",
+    )
+
+
+def _check_arguments(cfg: Config, seconds: float, emg_rate_hz: float) -> None:
+    """ValueError naming what cannot be generated: too short, too few EMG samples per tick,
+    a joint the person does not demonstrate, a finger sensor the glove lacks."""
     dt = cfg.daemon.tick_s
     if not (math.isfinite(seconds) and seconds >= dt):
         raise ValueError(f"seconds must be at least one tick ({dt} s), got {seconds!r}")
     if not (math.isfinite(emg_rate_hz) and emg_rate_hz * dt >= 1.0):
         raise ValueError(f"emg_rate_hz must give at least one sample per tick, "
                          f"got {emg_rate_hz!r}")
-    joints = list(cfg.policy.joints)
-    for j in joints:
+    for j in cfg.policy.joints:
         if j not in TARGET_JOINTS:
             raise ValueError(f"policy.joints: no training-arm target for {j!r} "
                              f"(the virtual person demonstrates {', '.join(TARGET_JOINTS)})")
@@ -66,10 +91,21 @@ def generate_demonstration(cfg: Config, seconds: float, seed: int,
             raise ValueError(f"targets.finger_sensors: sensor {s} does not exist on a "
                              f"{n_glove}-sensor glove")
 
-    person = person_for(cfg, seed)
-    n_ticks = math.floor(seconds / dt + 1e-9) + 1
-    t = np.arange(n_ticks) * dt
 
+@dataclass(frozen=True)
+class _EmgDrive:
+    """The person's EMG over the whole demonstration, ready for the tick loop."""
+
+    sensors: list[tuple[int, str]]  # (slot, muscle) of every EMG channel used
+    pipe: EmgPipeline
+    ends: np.ndarray  # per tick, the end of its block (t_{k-1}, t_k] of EMG samples
+    feedforward: np.ndarray  # the open-loop part of the drive, every sample
+    noise: np.ndarray  # per sample and sensor
+    intended: np.ndarray  # the elbow angle the person means, per tick
+
+
+def _emg_drive(cfg: Config, person: VirtualPerson, t: np.ndarray,
+               emg_rate_hz: float) -> _EmgDrive:
     # EMG sample times n / rate from the warm-up to the last tick, and where each tick's
     # block (t_{k-1}, t_k] ends (tick 0's block is the warm-up).
     n0 = -round(WARM_UP_S * emg_rate_hz)
@@ -81,56 +117,63 @@ def generate_demonstration(cfg: Config, seconds: float, seed: int,
     pipe = EmgPipeline(len(sensors), range(nb), range(nb, len(sensors)),
                        EmgNormalisation.uniform(len(sensors), cfg.emg.rest, cfg.emg.mvc),
                        cfg.emg.tau)
-    feedforward = person.feedforward(ts)  # the open-loop part of the drive, every sample
+    feedforward = person.feedforward(ts)
     noise = person.emg_noise(ts, sensors)  # the expensive part, once for all samples
-    intended = person.intended_elbow(t)
+    return _EmgDrive(sensors, pipe, ends, feedforward, noise, person.intended_elbow(t))
 
-    # Training-arm pose at the ticks → targets.
-    pose = person.pose(t, n_glove)
+
+def _targets(cfg: Config, person: VirtualPerson, t: np.ndarray,
+             joints: list[str]) -> np.ndarray:
+    """The training arm's pose at the ticks mapped to the joints' targets, (J, T)."""
+    pose = person.pose(t, cfg.glove.sensors)
     fingers = pose.glove[:, list(cfg.targets.finger_sensors)]
     all_targets = target_map(cfg).map(pose.wrist_pitch, pose.wrist_roll, fingers)
-    targets = np.stack([all_targets[j] for j in joints])  # (J, T)
-    j_lo = np.array([cfg.joint_limits(j)[0] for j in joints])
-    j_hi = np.array([cfg.joint_limits(j)[1] for j in joints])
-    j_bound = np.array([cfg.velocity_bound(j) for j in joints])
+    return np.stack([all_targets[j] for j in joints])
 
+
+def _elbow_under_emg(cfg: Config, person: VirtualPerson, drive: _EmgDrive, n_ticks: int
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per tick: the EMG difference, the robot elbow's angle and its velocity over the
+    previous tick, the person closing the loop on the elbow they watch."""
+    dt = cfg.daemon.tick_s
     e_lo, e_hi = cfg.joint_limits("elbow")
     e_bound = cfg.velocity_bound("elbow")
     gain, deadband = cfg.elbow.gain, cfg.elbow.deadband
-
-    emg_diff = np.empty(n_ticks)
-    elbow = np.empty(n_ticks)
-    elbow_vel = np.empty(n_ticks)
-    measured = np.empty((len(joints), n_ticks))
+    emg_diff, elbow, elbow_vel = np.empty(n_ticks), np.empty(n_ticks), np.empty(n_ticks)
     pos = 0.5 * (e_lo + e_hi)
     vel = 0.0
-    joint_pos = np.clip(targets[:, 0], j_lo, j_hi)
     error = 0.0  # the person starts watching the robot at t = 0
     diff = 0.0
     start = 0
     for k in range(n_ticks):
-        end = int(ends[k])
+        end = int(drive.ends[k])
         if end > start:
             act = person.muscle_activation(
-                person.closed_loop_drive(feedforward[start:end], error))
-            diff = float(pipe.process(person.emg_volts(act, noise[start:end], sensors))[-1])
+                person.closed_loop_drive(drive.feedforward[start:end], error))
+            volts = person.emg_volts(act, drive.noise[start:end], drive.sensors)
+            diff = float(drive.pipe.process(volts)[-1])
             start = end
-        emg_diff[k] = diff
-        elbow[k] = pos
-        elbow_vel[k] = vel
-        measured[:, k] = joint_pos
+        emg_diff[k], elbow[k], elbow_vel[k] = diff, pos, vel
         # Commands of this tick, applied until the next one.
-        error = intended[k] - pos
+        error = drive.intended[k] - pos
         new = min(max(pos + elbow_velocity(diff, gain, deadband, e_bound) * dt, e_lo), e_hi)
         vel = (new - pos) / dt
         pos = new
+    return emg_diff, elbow, elbow_vel
+
+
+def _teleoperated(cfg: Config, joints: list[str], targets: np.ndarray) -> np.ndarray:
+    """The measured joint angles Phase I teleoperation achieves, (J, T): the reactive
+    controller from the first target (clamped), within the velocity bounds and limits."""
+    dt = cfg.daemon.tick_s
+    j_lo = np.array([cfg.joint_limits(j)[0] for j in joints])
+    j_hi = np.array([cfg.joint_limits(j)[1] for j in joints])
+    j_bound = np.array([cfg.velocity_bound(j) for j in joints])
+    measured = np.empty(targets.shape)
+    joint_pos = np.clip(targets[:, 0], j_lo, j_hi)
+    for k in range(targets.shape[1]):
+        measured[:, k] = joint_pos
         joint_pos = np.clip(
             joint_pos + reactive_velocity(targets[:, k], joint_pos, j_bound, dt) * dt,
             j_lo, j_hi)
-
-    return Demonstration(
-        t=t, emg_diff=emg_diff, elbow=elbow, elbow_vel=elbow_vel,
-        targets={j: targets[i] for i, j in enumerate(joints)},
-        measured={j: measured[i] for i, j in enumerate(joints)},
-        source=f"synthetic demonstration (seed {seed}, {seconds:g} s)",
-    )
+    return measured

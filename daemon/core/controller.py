@@ -1,8 +1,9 @@
 """What one learning tick does, in every mode: the control law between inputs and the gate.
 
 The controller is synchronous and owns no I/O: the runtime hands it the latest inputs (EMG
-difference, training-arm targets, the arm reading) and sends what it returns through the
-safety gate to the arm. Per tick (40 ms):
+difference, the training arm's pose, the arm reading) and sends what it returns through the
+safety gate to the arm. `daemon.core.inputs` turns the inputs into targets and learner
+states. Per tick (40 ms):
 
 * the elbow follows proportional EMG control (paper §II, all modes);
 * the learned joints (wrist flexion, wrist rotation, hand):
@@ -17,26 +18,26 @@ safety gate to the arm. Per tick (40 ms):
 
 Actions are drawn on their own clock (the 75 ms action hold, `draw_actions`) from the policy
 at the latest tick's state, and paired in the update with the mean and sigma they were drawn
-from, exactly as in the offline trainer (`policy.training`).
+from. The update and the next policy come from the offline trainer's own kernel
+(`policy.acrl.step_one`, through `LearnerBank.step`), so online and offline learning are the
+same computation.
 """
 
 from __future__ import annotations
 
 import enum
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from daemon.config import Config
+from daemon.core.inputs import Inputs, LearnerState, learned_targets
 from daemon.core.learners import LearnerSetup
 from daemon.core.safety import GateResult, SafetyGate
 from policy.acrl import LearnerBank
 from policy.emg import elbow_velocity
 from policy.reactive import reactive_velocity
 from policy.targets import TargetMap
-
-PITCH_SENSOR = {18: 16, 22: 20}  # CyberGlove wrist pitch (flexion/extension), 0-based
 
 
 class Mode(enum.StrEnum):
@@ -46,21 +47,6 @@ class Mode(enum.StrEnum):
 
 
 MODE_NAMES = ("record", "learn", "deploy")  # the recording's `mode` column holds the index
-
-
-@dataclass
-class Inputs:
-    """Latest values from the device tasks, with the monotonic time each was measured."""
-
-    emg_diff: float = 0.0
-    biceps: float = 0.0
-    triceps: float = 0.0
-    emg_t: float = -math.inf
-    roll: float = math.nan
-    roll_t: float = -math.inf
-    pitch: float = math.nan
-    fingers: float = math.nan
-    glove_t: float = -math.inf
 
 
 @dataclass
@@ -90,11 +76,8 @@ class Controller:
         self.elbow = self.names.index("elbow")
         self.learned = np.array([self.names.index(j) for j in self.setup.joints])
         n_l = len(self.setup.joints)
-        self._lo = np.array([self.setup.space.joints[j][0] for j in self.setup.joints])
-        self._hi = np.array([self.setup.space.joints[j][1] for j in self.setup.joints])
         self._bounds = np.array([self.setup.bounds[j] for j in self.setup.joints])
         self._rng = np.random.Generator(np.random.PCG64(self.seed))
-        self.pitch_sensor = PITCH_SENSOR[self.cfg.glove.sensors]
         self.action = np.zeros(n_l)
         self.action_mu = np.zeros(n_l)
         self.action_sigma = np.ones(n_l)
@@ -102,11 +85,7 @@ class Controller:
         self.sigma = np.ones(n_l)
         self._x_prev: np.ndarray | None = None
         self._seen_prev = np.ones(n_l, dtype=bool)  # each learner's previous state was known
-        self._x = np.empty((n_l, 4))  # the learners' normalised states (the coder clips)
-        sp = self.setup.space
-        self._ranges = ((sp.emg[0], sp.emg[1] - sp.emg[0]),
-                        (sp.elbow[0], sp.elbow[1] - sp.elbow[0]),
-                        (-sp.elbow_velocity, 2.0 * sp.elbow_velocity))
+        self._state = LearnerState(self.setup.space, self.setup.joints)
         self._have_action = False
         self.updates = 0
 
@@ -143,13 +122,8 @@ class Controller:
 
     def targets(self, inputs: Inputs, now: float) -> np.ndarray:
         """Targets of the learned joints from the training arm, NaN where stale or unknown."""
-        stale = self.cfg.safety.target_stale_s
-        glove_ok = now - inputs.glove_t <= stale
-        roll_ok = now - inputs.roll_t <= stale
-        mapped = self.targets_map.map_one(
-            inputs.pitch if glove_ok else math.nan, inputs.roll if roll_ok else math.nan,
-            inputs.fingers if glove_ok else math.nan)
-        return np.array([mapped.get(j, math.nan) for j in self.setup.joints])
+        return learned_targets(self.targets_map, self.setup.joints, inputs, now,
+                               self.cfg.safety.target_stale_s)
 
     def tick(self, now: float, positions: np.ndarray, velocities: np.ndarray,
              arm_age_s: float, inputs: Inputs, faulted: bool, hold: bool = False) -> TickOutput:
@@ -201,36 +175,26 @@ class Controller:
         # previous state this would be). A NaN reward would poison its weights for good.
         seen = np.isfinite(pos_l) & bool(np.isfinite(positions[self.elbow])
                                          and np.isfinite(velocities[self.elbow]))
-        x = self._x
-        x[:, 0], x[:, 1], x[:, 2] = self._fixed_inputs(inputs.emg_diff, positions[self.elbow],
-                                                       velocities[self.elbow])
-        x[:, 3] = np.where(seen, (pos_l - self._lo) / (self._hi - self._lo), 0.5)
-        feats = self.setup.coder.encode(x)
-        learned = False
+        feats = self.setup.coder.encode(self._state.of(
+            inputs.emg_diff, positions[self.elbow], velocities[self.elbow], pos_l, seen))
+        # Each learner learns only from ticks where its own target is known.
+        known = np.zeros(len(seen), dtype=bool)
         if self.learning and self._x_prev is not None and self._have_action:
-            # Each learner learns only from ticks where its own target is known.
             known = np.isfinite(targets) & seen & self._seen_prev
-            if known.any():
-                reward = np.where(known, -np.abs(np.where(known, targets, 0.0)
-                                                 - np.where(known, pos_l, 0.0)), 0.0)
-                bank.update(self._x_prev, feats, reward, self.action, self.action_mu,
-                            self.action_sigma, self.setup.params, mask=known)
-                self.updates += 1
-                learned = True
+        learned = bool(known.any())
+        reward = np.where(known, -np.abs(np.where(known, targets, 0.0)
+                                         - np.where(known, pos_l, 0.0)), 0.0)
+        # The replay's kernel: learn from the last transition, then the policy at this state.
+        x_prev = feats if self._x_prev is None else self._x_prev
+        self.mu, self.sigma = bank.step(x_prev, feats, reward, self.action, self.action_mu,
+                                        self.action_sigma, self.setup.params, learn=known)
+        if learned:
+            self.updates += 1
         self._x_prev = feats
         self._seen_prev = seen
-        self.mu, self.sigma = bank.policy(feats, self.setup.params)
         if not self._have_action:
             self.draw_actions()
         return learned
-
-    def _fixed_inputs(self, emg: float, elbow: float, elbow_vel: float) -> tuple[float, ...]:
-        """`StateSpace.fixed_inputs` for one state, in scalars (the per-tick path)."""
-        out = []
-        for v, (lo, span) in zip((emg, elbow, elbow_vel), self._ranges, strict=True):
-            u = (v - lo) / span
-            out.append(min(max(u, 0.0), 1.0) if math.isfinite(u) else 0.5)
-        return tuple(out)
 
     def draw_actions(self) -> None:
         """The action hold's clock: a new action per learner from the latest tick's policy."""

@@ -18,6 +18,11 @@ from typing import TypeVar
 
 T = TypeVar("T")
 
+#: Reading or writing a weights or configuration file that takes longer is given up (slow or
+#: blocked storage); the mode, configuration or weights stay as they were. Callers read it
+#: at call time (`offload.FILE_TIMEOUT_S`), so that a test may shorten it.
+FILE_TIMEOUT_S = 3.0
+
 
 class OffloadTimeout(TimeoutError):
     """The call did not finish in time; it may still be running, and is abandoned."""

@@ -62,8 +62,13 @@ STOP_REASONS = (Reason.NONFINITE | Reason.STALE_EMG | Reason.STALE_ARM | Reason.
                 | Reason.POSITION_UNKNOWN)
 
 
+def _flat_or_none(value: Any) -> np.ndarray | None:
+    """`value` as a flat float64 copy; None for a scalar."""
+    return np.array(value, dtype=np.float64).reshape(-1) if np.ndim(value) else None
+
+
 def _vector(name: str, value: Any, n: int | None = None) -> np.ndarray:
-    a = np.array(value, dtype=np.float64).reshape(-1) if np.ndim(value) else None
+    a = _flat_or_none(value)
     if a is None or (n is not None and a.shape != (n,)):
         raise ValueError(f"GateLimits.{name}: must be a vector of {n} numbers, got {value!r}")
     if not np.all(np.isfinite(a)):
@@ -170,6 +175,31 @@ def _fresh(age: Any, limit: float) -> bool:
     return -limit <= a <= limit  # False for NaN, +-inf and timestamps from the future
 
 
+def _require_joint_shape(what: str, a: np.ndarray | None, value: Any,
+                         joints: tuple[str, ...]) -> None:
+    n = len(joints)
+    if a is None or a.shape != (n,):
+        raise ValueError(f"SafetyGate: {what} must have shape ({n},) for joints "
+                         f"{joints}, got {np.shape(value)}")
+
+
+def _stop_if_stale_or_faulted(v: np.ndarray, flags: np.ndarray, lim: GateLimits,
+                              arm_age_s: float, emg_age_s: float, faulted: bool,
+                              elbow_from_emg: bool) -> None:
+    """Rule 5, in place: stale EMG stops an EMG-driven elbow; stale arm feedback or a
+    latched fault stops every joint."""
+    if elbow_from_emg and lim.elbow_index is not None and not _fresh(emg_age_s,
+                                                                     lim.emg_stale_s):
+        v[lim.elbow_index] = 0.0
+        flags[lim.elbow_index] |= Reason.STALE_EMG
+    if not _fresh(arm_age_s, lim.arm_stale_s):
+        v[:] = 0.0
+        flags |= Reason.STALE_ARM
+    if bool(faulted):
+        v[:] = 0.0
+        flags |= Reason.FAULT
+
+
 class SafetyGate:
     """Applies `GateLimits` to every command; keeps the previous output for the rate limit."""
 
@@ -219,16 +249,10 @@ class SafetyGate:
         non-numeric value is a programming error (ValueError/TypeError), never a motion.
         """
         lim = self._limits
-        n = len(lim.joints)
-        cmd = np.array(commands, dtype=np.float64).reshape(-1) if np.ndim(commands) else None
-        pos = np.array(positions, dtype=np.float64).reshape(-1) if np.ndim(positions) else None
-        if cmd is None or cmd.shape != (n,):
-            raise ValueError(f"SafetyGate: commands must have shape ({n},) for joints "
-                             f"{lim.joints}, got {np.shape(commands)}")
-        if pos is None or pos.shape != (n,):
-            raise ValueError(f"SafetyGate: positions must have shape ({n},) for joints "
-                             f"{lim.joints}, got {np.shape(positions)}")
-        flags = np.zeros(n, dtype=np.int64)
+        cmd, pos = _flat_or_none(commands), _flat_or_none(positions)
+        _require_joint_shape("commands", cmd, commands, lim.joints)
+        _require_joint_shape("positions", pos, positions, lim.joints)
+        flags = np.zeros(len(lim.joints), dtype=np.int64)
 
         # 1. NaN/inf -> 0.
         nonfinite = ~np.isfinite(cmd)
@@ -260,16 +284,7 @@ class SafetyGate:
         flags[unknown] |= Reason.POSITION_UNKNOWN
 
         # 5. Watchdogs and faults.
-        if elbow_from_emg and lim.elbow_index is not None and not _fresh(emg_age_s,
-                                                                         lim.emg_stale_s):
-            v[lim.elbow_index] = 0.0
-            flags[lim.elbow_index] |= Reason.STALE_EMG
-        if not _fresh(arm_age_s, lim.arm_stale_s):
-            v[:] = 0.0
-            flags |= Reason.STALE_ARM
-        if bool(faulted):
-            v[:] = 0.0
-            flags |= Reason.FAULT
+        _stop_if_stale_or_faulted(v, flags, lim, arm_age_s, emg_age_s, faulted, elbow_from_emg)
 
         v += 0.0  # -0.0 -> 0.0, so a stop is a plain zero everywhere
         self._prev[:] = v

@@ -22,8 +22,8 @@ granted by group membership (the systemd unit runs the daemon as group ``bento-l
 Each client is served by its own task with bounded waits, so a slow or dead client cannot
 block others or the control loop; handlers run on the event loop and must not block.
 
-`query` is the client used by ``bento-lfd status``; `daemon.app.status_view` renders a status
-dict for a person.
+The client, used by ``bento-lfd status``, is `daemon.app.status_client`;
+`daemon.app.status_view` renders a status dict for a person.
 """
 
 from __future__ import annotations
@@ -51,8 +51,8 @@ MAX_LINE = 64 * 1024
 """Longest accepted request line in bytes (excluding the newline)."""
 
 SOCKET_MODE = 0o660
-_SUN_PATH_MAX = 107  # sockaddr_un.sun_path is 108 bytes including the terminating NUL
-_REPLY_LIMIT = 16 * 1024 * 1024  # the client accepts large status replies
+SUN_PATH_MAX = 107
+"""Longest socket path in bytes: sockaddr_un.sun_path is 108 bytes including the NUL."""
 _CLOSE_GRACE_S = 0.5  # close() waits this long for busy clients (shutdown has a 1 s budget)
 
 Handler = Callable[[dict[str, Any]], Awaitable[dict[str, Any]]]
@@ -60,10 +60,6 @@ Handler = Callable[[dict[str, Any]], Awaitable[dict[str, Any]]]
 #: Commands a reserved (control) slot serves.
 CONTROL_COMMANDS = frozenset({"mode", "clear_faults"})
 _CONTROL_READ_S = 2.0  # a reserved slot waits this long for its one request
-
-
-class StatusUnavailable(Exception):
-    """No daemon answered on the status socket (the message names the path and why)."""
 
 
 class StatusServerError(RuntimeError):
@@ -93,9 +89,9 @@ def resolve_socket_path(name: str | Path, state_dir: str | Path,
 
 
 def _check_path_length(path: Path) -> None:
-    if len(os.fsencode(path)) > _SUN_PATH_MAX:
+    if len(os.fsencode(path)) > SUN_PATH_MAX:
         raise StatusServerError(
-            f"status socket path {str(path)!r} is longer than the {_SUN_PATH_MAX} bytes a Unix "
+            f"status socket path {str(path)!r} is longer than the {SUN_PATH_MAX} bytes a Unix "
             "socket address can hold; configure a shorter [daemon] status_socket")
 
 
@@ -470,55 +466,3 @@ def _peek_cmd(line: bytes) -> str | None:
         return None
     cmd = request.get("cmd") if isinstance(request, dict) else None
     return cmd if isinstance(cmd, str) else None
-
-
-# ---------------------------------------------------------------------------------------------
-# client
-
-async def query(path: str | Path, request: dict[str, Any],
-                timeout: float = 2.0) -> dict[str, Any]:
-    """Send one request to the daemon at `path` and return its reply object.
-
-    Raises `StatusUnavailable` (the message names the path) when no daemon answers in
-    `timeout` seconds. A reply with ``"ok": false`` is returned, not raised.
-    """
-    path = Path(path)
-    where = f"bento-lfd status socket {path}"
-    if len(os.fsencode(path)) > _SUN_PATH_MAX:
-        raise StatusUnavailable(f"{where}: path too long for a Unix socket")
-    writer: asyncio.StreamWriter | None = None
-    try:
-        async with asyncio.timeout(timeout):
-            reader, writer = await asyncio.open_unix_connection(path, limit=_REPLY_LIMIT)
-            writer.write(json.dumps(request).encode() + b"\n")
-            await writer.drain()
-            line = await reader.readline()
-    except FileNotFoundError as e:
-        raise StatusUnavailable(f"{where} does not exist: is the daemon running?") from e
-    except ConnectionRefusedError as e:
-        raise StatusUnavailable(
-            f"nothing is listening on {where} (the daemon is not running; stale socket)"
-        ) from e
-    except PermissionError as e:
-        raise StatusUnavailable(
-            f"permission denied on {where} (is this user in group bento-lfd?)") from e
-    except TimeoutError as e:
-        raise StatusUnavailable(f"{where}: no reply within {timeout:g} s") from e
-    except ValueError as e:  # the reply is longer than the client's limit
-        raise StatusUnavailable(f"{where}: reply too long ({e})") from e
-    except OSError as e:
-        raise StatusUnavailable(f"{where}: {e.strerror or e}") from e
-    finally:
-        if writer is not None:
-            writer.close()
-            with contextlib.suppress(Exception):
-                await writer.wait_closed()
-    if not line:
-        raise StatusUnavailable(f"{where}: the daemon closed the connection without a reply")
-    try:
-        reply = json.loads(line)
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise StatusUnavailable(f"{where}: reply is not JSON ({e})") from e
-    if not isinstance(reply, dict):
-        raise StatusUnavailable(f"{where}: reply is not a JSON object")
-    return reply

@@ -6,23 +6,27 @@ the hardware, the wire-level simulator `bento-lfd simulate SECTION` serves for i
 driver's own rules for its keys. `build_devices`, `bento-lfd probe`, `bento-lfd simulate` and
 config validation read this table; nothing else branches on driver names.
 
-Entries import their driver lazily, so a daemon configured for hardware imports no simulator
-code (tests/daemon/devices/test_registry.py checks `sys.modules`). A new driver is a new
-package under `drivers/` plus one `register(DriverEntry(...))` here (or from a plugin or a
-test).
+An entry names its functions as `"module:function"` (the syntax of Python entry points) and
+they are imported when first called: the registry itself imports nothing of the daemon, the
+configuration can ask it for driver names and rules without importing any driver, and a daemon
+configured for hardware imports no simulator code (tests/daemon/devices/test_registry.py
+checks `sys.modules`). The built-in drivers' functions are in `daemon/devices/builders.py`. A
+new driver is a new package under `drivers/` plus one `register(DriverEntry(...))` (here, or
+from a plugin or a test, which may pass the functions themselves).
 """
 
 from __future__ import annotations
 
-import functools
+import importlib
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from drivers.base import ArmDriver, EmgDriver, GloveDriver
 
-if TYPE_CHECKING:
-    from daemon.config import Config
+# A `daemon.config.Config`; the registry reads only `cfg.<section>.driver` and hands `cfg` on
+# (typed loosely so the configuration, which asks the registry, is not imported by it).
+Config = Any
 
 SECTIONS = ("arm", "emg", "glove")
 
@@ -58,16 +62,24 @@ class BuildContext:
 
     def fakes(self) -> tuple[Any, Any, Any]:
         if self._fakes is None:
-            from daemon.devices.simulated import in_process_devices
-
+            in_process_devices = resolve("daemon.devices.simulated:in_process_devices")
             self._fakes = in_process_devices(self.cfg, self.seed)
         return self._fakes
 
 
 Build = Callable[[BuildContext], Any]
-Probe = Callable[["Config"], Awaitable[dict[str, Any]]]
-Simulate = Callable[["Config", SimulateRequest], int]
-Check = Callable[["Config"], None]
+Probe = Callable[[Config], Awaitable[dict[str, Any]]]
+Simulate = Callable[[Config, SimulateRequest], int]
+Check = Callable[[Config], None]
+Ref = str | Callable[..., Any]  # "module:function", or the function itself
+
+
+def resolve(ref: Ref) -> Callable[..., Any]:
+    """The function `ref` names ("package.module:function"), imported now."""
+    if callable(ref):
+        return ref
+    module, _, name = ref.partition(":")
+    return getattr(importlib.import_module(module), name)
 
 
 @dataclass(frozen=True)
@@ -78,10 +90,10 @@ class DriverEntry:
     section: str
     name: str
     summary: str
-    build: Build
-    simulate: Simulate
-    probe: Probe | None = None
-    check: Check | None = None
+    build: Ref      # Build
+    simulate: Ref   # Simulate
+    probe: Ref | None = None  # Probe
+    check: Ref | None = None  # Check
 
     @property
     def simulated(self) -> bool:
@@ -130,19 +142,19 @@ def check(cfg: Config) -> None:
     """The configured drivers' own rules (config validation calls this)."""
     for e in configured(cfg).values():
         if e.check is not None:
-            e.check(cfg)
+            resolve(e.check)(cfg)
 
 
 def build(section: str, cfg: Config, seed: int = 0) -> Any:
     """The one configured device of `section`."""
-    return configured(cfg)[section].build(BuildContext(cfg, seed))
+    return resolve(configured(cfg)[section].build)(BuildContext(cfg, seed))
 
 
 def build_devices(cfg: Config, seed: int = 0) -> Devices:
     """The configured devices; "sim" gives in-process simulated devices (fed by one virtual
     person of `seed`)."""
     ctx = BuildContext(cfg, seed)
-    built = {s: e.build(ctx) for s, e in configured(cfg).items()}
+    built = {s: resolve(e.build)(ctx) for s, e in configured(cfg).items()}
     return Devices(**built)
 
 
@@ -154,7 +166,7 @@ async def probe_report(cfg: Config) -> dict[str, dict[str, Any]]:
             report[section] = {"driver": e.name, "note": "simulated in process"}
             continue
         try:
-            report[section] = {"driver": e.name, **await e.probe(cfg)}
+            report[section] = {"driver": e.name, **await resolve(e.probe)(cfg)}
         except Exception as exc:
             report[section] = {"driver": e.name, "error": str(exc)}
     return report
@@ -162,173 +174,43 @@ async def probe_report(cfg: Config) -> dict[str, dict[str, Any]]:
 
 def simulate(section: str, cfg: Config, request: SimulateRequest) -> int:
     """Serve the configured `section` driver's wire-level simulator until SIGINT/SIGTERM."""
-    return configured(cfg)[section].simulate(cfg, request)
+    return resolve(configured(cfg)[section].simulate)(cfg, request)
+
 
 
 # -- the built-in drivers ---------------------------------------------------------------------
-# Each builder, probe and simulator imports its driver when called, never at import time.
 
 
-def _fake(index: int, ctx: BuildContext) -> Any:
-    return ctx.fakes()[index]
+def _builtin(section: str, name: str, summary: str, build: str, simulate: str,
+             probe: str | None, check: str) -> DriverEntry:
+    """An entry whose functions are in daemon/devices/builders.py."""
+    def ref(fn: str | None) -> str | None:
+        return None if fn is None else f"daemon.devices.builders:{fn}"
 
-
-def _dynamixel_arm(ctx: BuildContext) -> Any:
-    from drivers.dynamixel.arm import BentoArm
-
-    cfg = ctx.cfg
-    a = cfg.arm
-    return BentoArm.from_config(a, max_velocity=cfg.safety.max_velocity, retries=a.retries,
-                                margin_s=a.timeout_margin_s, watchdog_s=a.watchdog_s,
-                                lookahead_s=a.lookahead_s,
-                                temperature_warning_c=a.temperature_warning_c,
-                                temperature_error_c=a.temperature_error_c)
-
-
-async def _probe_dynamixel(cfg: Config) -> dict[str, Any]:
-    from drivers.dynamixel.arm import probe
-
-    a = cfg.arm
-    ids = [a.joints.get(n).id for n in a.joints.names()]
-    try:
-        servos = await probe(a.port, a.baud, a.protocol, ids)
-    except Exception as exc:
-        servos = [{"error": str(exc)}]
-    return {"port": a.port, "baud": a.baud, "protocol": a.protocol, "servos": servos}
-
-
-def _simulate_servo_bus(cfg: Config, request: SimulateRequest) -> int:
-    from drivers.sim.dynamixel import servo_bus
-
-    argv = ["--protocol", str(cfg.arm.protocol), "--baud", str(cfg.arm.baud)]
-    if request.link:
-        argv += ["--link", request.link]
-    return servo_bus.main(argv)
-
-
-def _canopen_arm(ctx: BuildContext) -> Any:
-    from drivers.canopen.driver import CanArm
-
-    try:
-        return CanArm.from_config(ctx.cfg.arm, max_velocity=ctx.cfg.safety.max_velocity)
-    except ValueError as exc:
-        raise DeviceConfigError(f"arm: {exc}") from None
-
-
-async def _probe_canopen(cfg: Config) -> dict[str, Any]:
-    from drivers.canopen.driver import probe
-
-    a = cfg.arm
-    nodes = [a.joints.get(n).id for n in a.joints.names()]
-    try:
-        report = await probe(a.can_interface, a.can_channel, nodes,
-                             bitrate=a.can_bitrate if a.can_interface != "socketcan" else None,
-                             sdo_timeout_s=a.sdo_timeout_s)
-    except Exception as exc:
-        return {"channel": a.can_channel, "error": str(exc)}
-    for node, name in zip(report.get("nodes", []), a.joints.names(), strict=False):
-        node["joint"] = name
-    return report
-
-
-def _simulate_can_drives(cfg: Config, request: SimulateRequest) -> int:
-    from daemon.devices.simulated import serve_can_drives
-
-    return serve_can_drives(cfg)
-
-
-def _trigno(ctx: BuildContext) -> Any:
-    from drivers.trigno.driver import TrignoEmg
-    from policy.roll import estimator_for
-
-    e = ctx.cfg.emg
-    roll = functools.partial(estimator_for, axis=tuple(e.forearm_axis),
-                             time_constant_s=e.roll_time_constant_s)
-    # Every slot the daemon uses must hold a paired, active sensor (checked at connect).
-    slots = {**dict.fromkeys(e.biceps, "emg.biceps"), **dict.fromkeys(e.triceps, "emg.triceps"),
-             e.wrist_imu: "emg.wrist_imu"}
-    return TrignoEmg(e.host, e.command_port, e.emg_port, e.aux_port, port_set=e.port_set,
-                     wrist_imu=e.wrist_imu, slots=slots, roll_factory=roll,
-                     stale_timeout_s=e.stale_timeout_s)
-
-
-async def _probe_trigno(cfg: Config) -> dict[str, Any]:
-    from drivers.trigno.driver import probe
-
-    e = cfg.emg
-    try:
-        return {"host": e.host, **await probe(e.host, e.command_port, e.emg_port, e.aux_port,
-                                              port_set=e.port_set)}
-    except Exception as exc:
-        return {"host": e.host, "error": str(exc)}
-
-
-def _simulate_trigno(cfg: Config, request: SimulateRequest) -> int:
-    from drivers.sim.trigno import server
-
-    e = cfg.emg
-    argv = ["--seed", str(request.seed), "--host", e.host,
-            "--command-port", str(e.command_port), "--emg-port", str(e.emg_port),
-            "--aux-port", str(e.aux_port), "--port-set", e.port_set,
-            "--wrist-imu", str(e.wrist_imu),
-            "--biceps", ",".join(map(str, e.biceps)),
-            "--triceps", ",".join(map(str, e.triceps))]
-    return server.main(argv)
-
-
-def _cyberglove(ctx: BuildContext) -> Any:
-    from drivers.cyberglove.calibration import CalibrationError
-    from drivers.cyberglove.driver import CyberGlove
-
-    cfg = ctx.cfg
-    g = cfg.glove
-    try:
-        return CyberGlove(g.port, g.baud, n_sensors=g.sensors, rate_hz=g.rate_hz,
-                          calibration=g.calibration,
-                          target_stale_s=cfg.safety.target_stale_s)  # bounds a buzz's pause
-    except CalibrationError as exc:
-        raise DeviceConfigError(f"glove.calibration: {exc}") from None
-
-
-async def _probe_cyberglove(cfg: Config) -> dict[str, Any]:
-    from drivers.cyberglove.driver import probe
-
-    try:
-        return {"port": cfg.glove.port, **await probe(cfg.glove.port, cfg.glove.baud)}
-    except Exception as exc:
-        return {"port": cfg.glove.port, "error": str(exc)}
-
-
-def _simulate_glove(cfg: Config, request: SimulateRequest) -> int:
-    from daemon.devices.simulated import person_for
-    from drivers.sim.cyberglove import glove
-
-    argv = ["--sensors", str(cfg.glove.sensors), "--rate", str(cfg.glove.rate_hz),
-            "--seed", str(request.seed)]
-    if request.link:
-        argv += ["--link", request.link]
-    return glove.main(argv, person=person_for(cfg, request.seed))
+    return DriverEntry(section, name, summary, ref(build), ref(simulate), ref(probe), ref(check))
 
 
 for _entry in (
-    DriverEntry("arm", "sim", "the Bento Arm simulated in process",
-                functools.partial(_fake, 0), _simulate_servo_bus),
-    DriverEntry("arm", "dynamixel", "the Bento Arm's Dynamixel MX servos (Protocol 1.0/2.0)",
-                _dynamixel_arm, _simulate_servo_bus, _probe_dynamixel),
-    DriverEntry("arm", "canopen", "CiA 402 drives on a CANopen bus",
-                _canopen_arm, _simulate_can_drives, _probe_canopen),
-    DriverEntry("emg", "sim", "Trigno EMG and IMU simulated in process",
-                functools.partial(_fake, 1), _simulate_trigno),
-    DriverEntry("emg", "trigno", "Delsys Trigno base station (SDK over TCP)",
-                _trigno, _simulate_trigno, _probe_trigno),
-    DriverEntry("glove", "sim", "CyberGlove simulated in process",
-                functools.partial(_fake, 2), _simulate_glove),
-    DriverEntry("glove", "cyberglove", "CyberGlove II/III (serial)",
-                _cyberglove, _simulate_glove, _probe_cyberglove),
+    #        section  name          summary
+    #        build            simulate               probe               check
+    _builtin("arm", "sim", "the Bento Arm simulated in process",
+             "fake_arm", "simulate_servo_bus", None, "check_dynamixel"),
+    _builtin("arm", "dynamixel", "the Bento Arm's Dynamixel MX servos (Protocol 1.0/2.0)",
+             "dynamixel_arm", "simulate_servo_bus", "probe_dynamixel", "check_dynamixel"),
+    _builtin("arm", "canopen", "CiA 402 drives on a CANopen bus",
+             "canopen_arm", "simulate_can_drives", "probe_canopen", "check_canopen"),
+    _builtin("emg", "sim", "Trigno EMG and IMU simulated in process",
+             "fake_emg", "simulate_trigno", None, "check_trigno"),
+    _builtin("emg", "trigno", "Delsys Trigno base station (SDK over TCP)",
+             "trigno", "simulate_trigno", "probe_trigno", "check_trigno"),
+    _builtin("glove", "sim", "CyberGlove simulated in process",
+             "fake_glove", "simulate_glove", None, "check_cyberglove"),
+    _builtin("glove", "cyberglove", "CyberGlove II/III (serial)",
+             "cyberglove", "simulate_glove", "probe_cyberglove", "check_cyberglove"),
 ):
     register(_entry)
 del _entry
 
 __all__ = ["SECTIONS", "BuildContext", "DeviceConfigError", "Devices", "DriverEntry",
            "SimulateRequest", "build", "build_devices", "check", "configured", "entry",
-           "names", "probe_report", "register", "simulate", "unregister"]
+           "names", "probe_report", "register", "resolve", "simulate", "unregister"]

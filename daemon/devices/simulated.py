@@ -13,7 +13,6 @@ daemon in another process.
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 import time
 from typing import Any
@@ -50,7 +49,7 @@ def can_drive_specs(cfg: Config) -> list[Any]:
     """Simulated CiA 402 drives for the configured CANopen joints: each at the middle of its
     limits (which are its software limits, in counts), capped at 1.5x its velocity limit."""
     from drivers.canopen.driver import CanArm
-    from drivers.sim.canopen.drives import DriveSpec
+    from drivers.sim.canopen.spec import DriveSpec
 
     arm = CanArm.from_config(cfg.arm, max_velocity=cfg.safety.max_velocity)
     specs = []
@@ -66,7 +65,7 @@ def can_drive_specs(cfg: Config) -> list[Any]:
 
 def serve_can_drives(cfg: Config) -> int:
     """`bento-lfd simulate arm` for a CANopen arm: the configured drives on its bus."""
-    from drivers.sim.canopen import drives as can_drives
+    from drivers.sim.canopen import cli as can_drives
 
     a = cfg.arm
     if a.can_interface == "virtual":
@@ -119,11 +118,10 @@ class WireSimulators:
         self.start_t: float | None = None
 
     def _elbow_error(self, person_t: float) -> float | None:
+        from drivers.dynamixel.units import ticks_to_rad
+
         j = self.cfg.arm.joints.elbow
-        ticks = self.servo.position(j.id)
-        angle = ticks * 2.0 * math.pi / 4096.0
-        if j.direction < 0:
-            angle = 2.0 * math.pi - angle
+        angle = ticks_to_rad(self.servo.position(j.id), j.direction)
         return float(self.person.intended_elbow(person_t)) - angle
 
     async def start(self) -> Config:

@@ -19,7 +19,7 @@ check raises :class:`RecordingError` naming the column and the time: it is not m
 but a recording that does not fit the configuration (or a bug upstream).
 :func:`demonstration_checks` gives the limits and bounds a configuration implies.
 
-The recording is read with :func:`daemon.recording.recorder.read_stream`, so a recording whose
+The recording is read with :func:`daemon.recording.reader.read_stream`, so a recording whose
 ``manifest.json`` is lost or damaged still exports (from its self-describing stream files; a
 warning says so).
 """
@@ -36,7 +36,8 @@ from pathlib import Path
 import numpy as np
 
 from daemon.config import Config
-from daemon.recording.recorder import ReadReport, RecordingError, read_stream
+from daemon.recording.format import RecordingError
+from daemon.recording.reader import ReadReport, read_stream
 from policy.demonstration import TICK_TOLERANCE, Demonstration, check_demonstration, write_csv
 
 __all__ = ["TICK_STREAM", "ExportReport", "demonstration_checks", "demonstration_from_recording",
@@ -110,6 +111,31 @@ def _runs(good: np.ndarray, t: np.ndarray, tick_s: float | None) -> tuple[list[t
         tick_s
 
 
+def _read_ticks(d: Path) -> tuple[np.ndarray, ReadReport]:
+    """The tick stream; a recording without one is named as such."""
+    try:
+        return read_stream(d, TICK_STREAM)
+    except RecordingError as exc:
+        if f"no stream {TICK_STREAM!r}" in str(exc):
+            raise RecordingError(f"{d}: recording has no {TICK_STREAM!r} stream, so no "
+                                 f"demonstration table (was it recorded in record mode?)"
+                                 ) from None
+        raise
+
+
+def _columns(d: Path, rows: np.ndarray, needed: Sequence[str]) -> dict[str, np.ndarray]:
+    """The ``needed`` scalar columns of the tick stream as float64; a missing one is named."""
+    names = rows.dtype.names or ()
+    for name in needed:
+        if name not in names:
+            raise RecordingError(f"{d}: stream {TICK_STREAM!r} lacks column {name!r} "
+                                 f"(has: {', '.join(names)})")
+        if rows.dtype[name].shape:
+            raise RecordingError(f"{d}: stream {TICK_STREAM!r} column {name!r} is not a scalar "
+                                 f"column (shape {rows.dtype[name].shape})")
+    return {n: np.asarray(rows[n], dtype=np.float64) for n in needed}
+
+
 def demonstration_from_recording(
     directory: str | os.PathLike[str],
     joints: Sequence[str],
@@ -133,26 +159,9 @@ def demonstration_from_recording(
         raise RecordingError(f"{d}: no learned joints requested")
     if tick_s is not None and not (math.isfinite(tick_s) and tick_s > 0):
         raise ValueError(f"tick_s must be > 0, got {tick_s}")
-    try:
-        rows, report = read_stream(d, TICK_STREAM)
-    except RecordingError as exc:
-        if f"no stream {TICK_STREAM!r}" in str(exc):
-            raise RecordingError(f"{d}: recording has no {TICK_STREAM!r} stream, so no "
-                                 f"demonstration table (was it recorded in record mode?)"
-                                 ) from None
-        raise
-    targets = [f"target_{j}" for j in joints]
-    measured = [f"pos_{j}" for j in joints]
-    needed = [*BASE_COLUMNS, *targets, *measured]
-    names = rows.dtype.names or ()
-    for name in needed:
-        if name not in names:
-            raise RecordingError(f"{d}: stream {TICK_STREAM!r} lacks column {name!r} "
-                                 f"(has: {', '.join(names)})")
-        if rows.dtype[name].shape:
-            raise RecordingError(f"{d}: stream {TICK_STREAM!r} column {name!r} is not a scalar "
-                                 f"column (shape {rows.dtype[name].shape})")
-    cols = {n: np.asarray(rows[n], dtype=np.float64) for n in needed}
+    rows, report = _read_ticks(d)
+    needed = [*BASE_COLUMNS, *(f"target_{j}" for j in joints), *(f"pos_{j}" for j in joints)]
+    cols = _columns(d, rows, needed)
     good = np.ones(len(rows), dtype=bool)
     for v in cols.values():
         good &= np.isfinite(v)

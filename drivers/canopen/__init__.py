@@ -1,1 +1,12 @@
-"""CANopen (CiA 301) and CiA 402 drive-profile codecs for a CAN-bus prosthesis arm."""
+"""CANopen (CiA 301) and CiA 402 drive-profile codecs, and the driver of a CAN-bus arm.
+
+* :mod:`.protocol` — sans-I/O CiA 301 frames (NMT, SYNC, heartbeat, EMCY, PDO, SDO);
+* :mod:`.cia402` — the CiA 402 drive profile: objects, state machine, PDO layout, EMCY kinds;
+* :mod:`.joint` — `CanJoint` (joint units to drive counts) and what the driver knows of a drive;
+* :mod:`.link` — `CanopenLink`: the bus, frames in and the SDO client;
+* :mod:`.startup` — `DriveStartup`: connect's reset, configuration and NMT start of the drives;
+* :mod:`.driver` — `CanArm` (a ``drivers.base.ArmDriver``): the cyclic PDO exchange, torque
+  and faults;
+* :mod:`.probe` — `probe`: which nodes answer, without commanding them;
+* :mod:`.settings` — `CanopenSettings`: the driver's `[arm]` keys, and `check`, their rules.
+"""

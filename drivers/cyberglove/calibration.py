@@ -6,7 +6,8 @@ Each sensor ``i`` maps its raw byte (1..254) to a joint angle by ::
 
 (the usual CyberGlove calibration, reference §B.5; gains of about ±0.4–0.7°/count, negative
 for sensors that bend the other way). Angles follow the sign conventions of the virtual person
-(``drivers/sim/person.py``): flexion > 0, wrist pitch > 0 is flexion, abduction > 0 spreads.
+(``drivers/sim/person/virtual_person.py``): flexion > 0, wrist pitch > 0 is flexion,
+abduction > 0 spreads.
 
 File format (JSON)
 ------------------
@@ -28,7 +29,9 @@ its name (``protocol.SENSORS_18`` / ``SENSORS_22``), so a file written for the o
 size, or with sensors swapped, is refused. A 22-sensor file also serves an 18-sensor glove
 (its sensors are picked by name); an 18-sensor file cannot serve a 22-sensor glove. Gains must
 be finite, non-zero and at most 1 rad/count; offsets finite. Unknown keys are errors. Every
-problem raises :class:`CalibrationError` naming the file and the problem.
+problem raises :class:`GloveCalibrationError` naming the file and the problem.
+:meth:`Calibration.to_json` gives a file's content; whoever writes it (``bento-lfd calibrate
+glove`` writes it atomically) checks it with :func:`check_saved`.
 
 The shipped default (``default_calibration.json`` beside this module, 22 sensors) is a
 plausible generic glove, not anyone's hand: it spans each joint's range of motion within the
@@ -51,7 +54,6 @@ import importlib.resources
 import json
 import math
 import os
-import tempfile
 import time
 from collections.abc import Awaitable, Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -67,9 +69,10 @@ __all__ = [
     "FORMAT",
     "MAX_GAIN",
     "Calibration",
-    "CalibrationError",
     "CalibrationPose",
+    "GloveCalibrationError",
     "calibrate",
+    "check_saved",
     "default_calibration",
     "load_calibration",
 ]
@@ -82,7 +85,7 @@ _KEYS = {"format", "version", "hand", "note", "sensors"}
 _SENSOR_KEYS = {"name", "gain", "offset"}
 
 
-class CalibrationError(ValueError):
+class GloveCalibrationError(ValueError):
     """A calibration file or fit is unusable; the message names the file and the problem."""
 
 
@@ -108,16 +111,16 @@ class Calibration:
         gain, offset = _ro(self.gain), _ro(self.offset)
         where = self.source
         if names not in (SENSORS_18, SENSORS_22):
-            raise CalibrationError(f"{where}: sensors must be the 18 or 22 CyberGlove sensors "
-                                   f"in record order, got {list(names)}")
+            raise GloveCalibrationError(f"{where}: sensors must be the 18 or 22 CyberGlove sensors "
+                                        f"in record order, got {list(names)}")
         if gain.shape != (len(names),) or offset.shape != (len(names),):
-            raise CalibrationError(f"{where}: need {len(names)} gains and offsets, got "
-                                   f"{gain.shape} and {offset.shape}")
+            raise GloveCalibrationError(f"{where}: need {len(names)} gains and offsets, got "
+                                        f"{gain.shape} and {offset.shape}")
         for i, name in enumerate(names):
             _check_pair(where, i, name, gain[i], offset[i])
         if self.hand not in (None, "right", "left"):
-            raise CalibrationError(f"{where}: hand must be \"right\", \"left\" or null, "
-                                   f"got {self.hand!r}")
+            raise GloveCalibrationError(f"{where}: hand must be \"right\", \"left\" or null, "
+                                        f"got {self.hand!r}")
         object.__setattr__(self, "names", names)
         object.__setattr__(self, "gain", gain)
         object.__setattr__(self, "offset", offset)
@@ -151,8 +154,8 @@ class Calibration:
             return self
         want = sensor_names(n_sensors)
         if not set(want) <= set(self.names):
-            raise CalibrationError(f"{self.source}: calibrates {self.n_sensors} sensors, the "
-                                   f"glove sends {n_sensors}")
+            raise GloveCalibrationError(f"{self.source}: calibrates {self.n_sensors} sensors, the "
+                                        f"glove sends {n_sensors}")
         idx = [self.names.index(n) for n in want]
         return Calibration(want, self.gain[idx], self.offset[idx], self.hand, self.note,
                            self.source)
@@ -164,81 +167,70 @@ class Calibration:
                         for n, g, o in zip(self.names, self.gain, self.offset, strict=True)],
         }
 
-    def save(self, path: str | os.PathLike[str]) -> Path:
-        """Write atomically (temporary file, fsync, rename) and check it loads back."""
-        path = Path(path)
-        text = json.dumps(self.to_dict(), indent=2) + "\n"
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent or ".")
-        try:
-            with os.fdopen(fd, "w") as f:
-                f.write(text)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        load_calibration(path, self.n_sensors)
-        return path
+    def to_json(self) -> str:
+        """The calibration file's content (see the module docstring); check the written file
+        with :func:`check_saved`."""
+        return json.dumps(self.to_dict(), indent=2) + "\n"
 
 
 def _check_pair(where: str, i: int, name: str, gain: float, offset: float) -> None:
     if not math.isfinite(gain):
-        raise CalibrationError(f"{where}: sensor {i} ({name}): gain must be finite, got {gain}")
+        raise GloveCalibrationError(f"{where}: sensor {i} ({name}): gain must be finite, "
+                                    f"got {gain}")
     if not math.isfinite(offset):
-        raise CalibrationError(f"{where}: sensor {i} ({name}): offset must be finite, "
-                               f"got {offset}")
+        raise GloveCalibrationError(f"{where}: sensor {i} ({name}): offset must be finite, "
+                                    f"got {offset}")
     if gain == 0:
-        raise CalibrationError(f"{where}: sensor {i} ({name}): gain is 0 (every raw value "
-                               f"would give one angle)")
+        raise GloveCalibrationError(f"{where}: sensor {i} ({name}): gain is 0 (every raw value "
+                                    f"would give one angle)")
     if abs(gain) > MAX_GAIN:
-        raise CalibrationError(f"{where}: sensor {i} ({name}): |gain| {abs(gain):g} rad/count "
-                               f"exceeds {MAX_GAIN:g} (degrees instead of radians?)")
+        raise GloveCalibrationError(f"{where}: sensor {i} ({name}): |gain| {abs(gain):g} rad/count "
+                                    f"exceeds {MAX_GAIN:g} (degrees instead of radians?)")
 
 
 def _number(where: str, v: Any) -> float:
     if isinstance(v, bool) or not isinstance(v, int | float):
-        raise CalibrationError(f"{where}: must be a number, got {v!r}")
+        raise GloveCalibrationError(f"{where}: must be a number, got {v!r}")
     return float(v)
 
 
 def from_dict(data: Any, source: str) -> Calibration:
     """Validate a parsed calibration document."""
     if not isinstance(data, dict):
-        raise CalibrationError(f"{source}: the top level must be a JSON object")
+        raise GloveCalibrationError(f"{source}: the top level must be a JSON object")
     unknown = sorted(set(data) - _KEYS)
     if unknown:
-        raise CalibrationError(f"{source}: unknown key(s) {unknown}; expected {sorted(_KEYS)}")
+        raise GloveCalibrationError(f"{source}: unknown key(s) {unknown}; expected {sorted(_KEYS)}")
     if data.get("format") != FORMAT:
-        raise CalibrationError(f"{source}: \"format\" must be {FORMAT!r}, "
-                               f"got {data.get('format')!r}")
+        raise GloveCalibrationError(f"{source}: \"format\" must be {FORMAT!r}, "
+                                    f"got {data.get('format')!r}")
     if data.get("version") != VERSION:
-        raise CalibrationError(f"{source}: \"version\" must be {VERSION}, "
-                               f"got {data.get('version')!r}")
+        raise GloveCalibrationError(f"{source}: \"version\" must be {VERSION}, "
+                                    f"got {data.get('version')!r}")
     note = data.get("note", "")
     if not isinstance(note, str):
-        raise CalibrationError(f"{source}: \"note\" must be a string")
+        raise GloveCalibrationError(f"{source}: \"note\" must be a string")
     sensors = data.get("sensors")
     if not isinstance(sensors, list):
-        raise CalibrationError(f"{source}: \"sensors\" must be a list of 18 or 22 sensors")
+        raise GloveCalibrationError(f"{source}: \"sensors\" must be a list of 18 or 22 sensors")
     if len(sensors) not in (18, 22):
-        raise CalibrationError(f"{source}: \"sensors\" has {len(sensors)} entries; a "
-                               f"CyberGlove has 18 or 22 sensors")
+        raise GloveCalibrationError(f"{source}: \"sensors\" has {len(sensors)} entries; a "
+                                    f"CyberGlove has 18 or 22 sensors")
     want = sensor_names(len(sensors))
     gains, offsets = [], []
     for i, s in enumerate(sensors):
         where = f"{source}: sensors[{i}]"
         if not isinstance(s, dict):
-            raise CalibrationError(f"{where}: must be an object with name, gain, offset")
+            raise GloveCalibrationError(f"{where}: must be an object with name, gain, offset")
         missing = sorted(_SENSOR_KEYS - set(s))
         extra = sorted(set(s) - _SENSOR_KEYS)
         if missing or extra:
-            raise CalibrationError(f"{where}: " + "; ".join(
+            raise GloveCalibrationError(f"{where}: " + "; ".join(
                 ([f"missing {missing}"] if missing else [])
                 + ([f"unknown key(s) {extra}"] if extra else [])))
         if s["name"] != want[i]:
-            raise CalibrationError(f"{where}: name is {s['name']!r}, but sensor {i} of a "
-                                   f"{len(sensors)}-sensor glove is {want[i]!r}")
+            raise GloveCalibrationError(f"{where}: name is {s['name']!r}, but sensor {i} of a "
+                                        f"{len(sensors)}-sensor glove is {want[i]!r}")
         gains.append(_number(f"{where}.gain", s["gain"]))
         offsets.append(_number(f"{where}.offset", s["offset"]))
     return Calibration(want, np.array(gains), np.array(offsets), data.get("hand"), note,
@@ -252,7 +244,7 @@ def default_calibration(n_sensors: int = 22) -> Calibration:
     try:
         data = json.loads(ref.read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError) as exc:  # a broken install
-        raise CalibrationError(f"{source}: cannot read the shipped default: {exc}") from exc
+        raise GloveCalibrationError(f"{source}: cannot read the shipped default: {exc}") from exc
     return from_dict(data, source).for_sensors(n_sensors)
 
 
@@ -265,19 +257,25 @@ def load_calibration(path: str | os.PathLike[str] | None,
     try:
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise CalibrationError(f"{p}: glove calibration file not found") from None
+        raise GloveCalibrationError(f"{p}: glove calibration file not found") from None
     except IsADirectoryError:
-        raise CalibrationError(f"{p}: is a directory, not a calibration file") from None
+        raise GloveCalibrationError(f"{p}: is a directory, not a calibration file") from None
     except (OSError, UnicodeDecodeError) as exc:
-        raise CalibrationError(f"{p}: cannot read the calibration file: {exc}") from exc
+        raise GloveCalibrationError(f"{p}: cannot read the calibration file: {exc}") from exc
     try:
         data = json.loads(text, parse_constant=_reject_constant)
     except json.JSONDecodeError as exc:
-        raise CalibrationError(f"{p}: not valid JSON: {exc.msg} at line {exc.lineno} "
-                               f"column {exc.colno}") from None
+        raise GloveCalibrationError(f"{p}: not valid JSON: {exc.msg} at line {exc.lineno} "
+                                    f"column {exc.colno}") from None
     except ValueError as exc:
-        raise CalibrationError(f"{p}: {exc}") from None
+        raise GloveCalibrationError(f"{p}: {exc}") from None
     return from_dict(data, str(p)).for_sensors(n_sensors)
+
+
+def check_saved(path: str | os.PathLike[str], cal: Calibration) -> None:
+    """Check that the file at ``path``, written from ``cal.to_json()``, loads back for
+    ``cal``'s glove (GloveCalibrationError if not: a truncated or foreign file)."""
+    load_calibration(path, cal.n_sensors)
 
 
 def _reject_constant(name: str) -> float:
@@ -371,35 +369,60 @@ async def calibrate(glove: _RawSource, poses: Sequence[CalibrationPose], prompt:
     names = sensor_names(n)
     base = (base or default_calibration(n)).for_sensors(n)
     if not poses:
-        raise CalibrationError("calibrate: no poses given")
+        raise GloveCalibrationError("calibrate: no poses given")
     for pose in poses:
         unknown = sorted(set(pose.angles) - set(SENSORS_22))
         if unknown:
-            raise CalibrationError(f"calibrate: pose {pose.name!r} names unknown sensor(s) "
-                                   f"{unknown}")
+            raise GloveCalibrationError(f"calibrate: pose {pose.name!r} names unknown "
+                                        f"sensor(s) {unknown}")
     points: list[list[tuple[float, float]]] = [[] for _ in names]
     for pose in poses:
-        used = [i for i, s in enumerate(names) if s in pose.angles]
-        ask = pose
-        for attempt in range(retries + 1):
-            await prompt(ask)
-            raw = await _hold(glove, hold_s, settle_s, clock)
-            if raw.shape[1] != n:
-                raise CalibrationError(f"calibrate: records have {raw.shape[1]} sensors, "
-                                       f"expected {n}")
-            std = raw.std(axis=0)
-            wobbly = [names[i] for i in used if std[i] > max_std_counts]
-            if not wobbly:
-                break
-            if attempt == retries:
-                raise CalibrationError(f"calibrate: pose {pose.name!r} was not held still "
-                                       f"(sensors {wobbly} moved more than {max_std_counts} "
-                                       f"counts) after {retries + 1} tries")
-            ask = dataclasses.replace(pose, instruction=pose.instruction + " Hold it still: "
-                                      f"{', '.join(wobbly)} moved.")
-        mean = raw.mean(axis=0)
-        for i in used:
-            points[i].append((float(mean[i]), float(pose.angles[names[i]])))
+        mean = await _held_still(glove, pose, prompt, names, hold_s, settle_s,
+                                 max_std_counts, retries, clock)
+        for i, s in enumerate(names):
+            if s in pose.angles:
+                points[i].append((float(mean[i]), float(pose.angles[s])))
+    gain, offset, fitted = _fit(points, names, base, min_span_counts)
+    note = (f"fitted by calibrate() from poses {[p.name for p in poses]}; gains fitted for "
+            f"{len(fitted)} sensors, offsets only for the rest")
+    try:
+        return Calibration(names, gain, offset, base.hand, note, "<calibrate>")
+    except GloveCalibrationError as exc:
+        raise GloveCalibrationError(f"calibrate: the fit is unusable: {exc}") from None
+
+
+async def _held_still(glove: _RawSource, pose: CalibrationPose, prompt: Prompt,
+                      names: Sequence[str], hold_s: float, settle_s: float,
+                      max_std_counts: float, retries: int,
+                      clock: Callable[[], float]) -> np.ndarray:
+    """The mean raw values of ``pose`` held still, asking again up to ``retries`` times."""
+    n = len(names)
+    used = [i for i, s in enumerate(names) if s in pose.angles]
+    ask = pose
+    for attempt in range(retries + 1):
+        await prompt(ask)
+        raw = await _hold(glove, hold_s, settle_s, clock)
+        if raw.shape[1] != n:
+            raise GloveCalibrationError(f"calibrate: records have {raw.shape[1]} sensors, "
+                                        f"expected {n}")
+        std = raw.std(axis=0)
+        wobbly = [names[i] for i in used if std[i] > max_std_counts]
+        if not wobbly:
+            break
+        if attempt == retries:
+            raise GloveCalibrationError(f"calibrate: pose {pose.name!r} was not held still "
+                                        f"(sensors {wobbly} moved more than {max_std_counts} "
+                                        f"counts) after {retries + 1} tries")
+        ask = dataclasses.replace(pose, instruction=pose.instruction + " Hold it still: "
+                                  f"{', '.join(wobbly)} moved.")
+    return raw.mean(axis=0)
+
+
+def _fit(points: Sequence[Sequence[tuple[float, float]]], names: Sequence[str],
+         base: Calibration, min_span_counts: float) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Per sensor, (mean raw, nominal angle) points → gain and offset, by least squares where
+    two poses differ; an offset alone (keeping ``base``'s gain) from one pose. Also the
+    names of the sensors whose gain was fitted."""
     gain = base.gain.copy()
     offset = base.offset.copy()
     fitted = []
@@ -410,17 +433,12 @@ async def calibrate(glove: _RawSource, poses: Sequence[CalibrationPose], prompt:
         a = np.array([p[1] for p in pts])
         if len(pts) >= 2 and np.ptp(a) > 0:
             if np.ptp(r) < min_span_counts:
-                raise CalibrationError(f"calibrate: sensor {i} ({names[i]}) changed only "
-                                       f"{np.ptp(r):.1f} counts across the poses; is the "
-                                       f"glove on properly?")
+                raise GloveCalibrationError(f"calibrate: sensor {i} ({names[i]}) changed only "
+                                            f"{np.ptp(r):.1f} counts across the poses; is the "
+                                            f"glove on properly?")
             g, o = np.polyfit(r, a, 1)
             gain[i], offset[i] = g, o
             fitted.append(names[i])
         else:
             offset[i] = float(np.mean(a - gain[i] * r))
-    note = (f"fitted by calibrate() from poses {[p.name for p in poses]}; gains fitted for "
-            f"{len(fitted)} sensors, offsets only for the rest")
-    try:
-        return Calibration(names, gain, offset, base.hand, note, "<calibrate>")
-    except CalibrationError as exc:
-        raise CalibrationError(f"calibrate: the fit is unusable: {exc}") from None
+    return gain, offset, fitted

@@ -12,9 +12,11 @@ import numpy as np
 
 from daemon.config import Config, from_mapping
 from daemon.core.controller import Mode
-from daemon.core.runtime import Daemon, Devices, RunOptions
+from daemon.core.runtime import Daemon
+from daemon.core.startup import RunOptions
+from daemon.devices.registry import Devices
 from daemon.devices.simulated import person_for
-from daemon.recording.recorder import read_session
+from daemon.recording.reader import read_session
 from drivers.sim.fakes import fakes_from_config
 
 

@@ -11,7 +11,7 @@ from daemon_kit import make_cfg, make_daemon, run_with
 from daemon import git_commit, version_string
 from daemon.core import learners
 from daemon.core.controller import Mode
-from daemon.recording.recorder import read_session
+from daemon.recording.reader import read_session
 
 ROOT = Path(__file__).resolve().parents[2]
 

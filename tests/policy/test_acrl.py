@@ -194,7 +194,7 @@ def test_warm_up_compiles_the_daemons_per_tick_entry_points() -> None:
     from pathlib import Path
 
     code = ("from policy import acrl, tiles; from policy.training import warm_up; warm_up(); "
-            "print(all(k.signatures for k in (acrl.learn_all, acrl.policy_all, "
+            "print(all(k.signatures for k in (acrl.learn_all, acrl.policy_all, acrl.step_all, "
             "tiles.encode_many)))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          cwd=Path(__file__).resolve().parents[2], timeout=300)

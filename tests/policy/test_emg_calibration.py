@@ -14,7 +14,7 @@ from drivers.base import EmgBlock
 from policy.emg import EmgNormalisation
 from policy.emg_calibration import (
     FORMAT,
-    CalibrationError,
+    EmgCalibrationError,
     calibrate,
     calibration_document,
     load_calibration,
@@ -76,7 +76,7 @@ def write(tmp_path: Path, **changes) -> Path:
 ])
 def test_invalid_files_name_the_file_and_the_problem(tmp_path: Path, changes, message) -> None:
     p = write(tmp_path, **changes)
-    with pytest.raises(CalibrationError) as e:
+    with pytest.raises(EmgCalibrationError) as e:
         load_calibration(p)
     assert str(e.value).startswith(str(p))
     assert message in str(e.value)
@@ -84,22 +84,22 @@ def test_invalid_files_name_the_file_and_the_problem(tmp_path: Path, changes, me
 
 def test_unreadable_files_and_expectations(tmp_path: Path) -> None:
     missing = tmp_path / "nope.json"
-    with pytest.raises(CalibrationError, match="no such file"):
+    with pytest.raises(EmgCalibrationError, match="no such file"):
         load_calibration(missing)
     p = tmp_path / "broken.json"
     p.write_text('{"format": ')
-    with pytest.raises(CalibrationError, match=r"not valid JSON \(line 1"):
+    with pytest.raises(EmgCalibrationError, match=r"not valid JSON \(line 1"):
         load_calibration(p)
     p.write_text("[1, 2]")
-    with pytest.raises(CalibrationError, match="JSON object"):
+    with pytest.raises(EmgCalibrationError, match="JSON object"):
         load_calibration(p)
     p.write_text('{"format": "bento-lfd-emg-calibration", "version": 1, "rest": NaN}')
-    with pytest.raises(CalibrationError):
+    with pytest.raises(EmgCalibrationError):
         load_calibration(p)
     good = write(tmp_path)
-    with pytest.raises(CalibrationError, match="source has 8"):
+    with pytest.raises(EmgCalibrationError, match="source has 8"):
         load_calibration(good, n_channels=8)
-    with pytest.raises(CalibrationError, match="recalibrate"):
+    with pytest.raises(EmgCalibrationError, match="recalibrate"):
         load_calibration(good, tau=0.05)
 
 
@@ -223,17 +223,17 @@ async def test_calibrating_the_virtual_person_finds_its_surface_emg_levels() -> 
 
 async def test_a_loose_electrode_is_named() -> None:
     src = ScriptedSource(loose=3)
-    with pytest.raises(CalibrationError, match=r"triceps \(slot 3\)"):
+    with pytest.raises(EmgCalibrationError, match=r"triceps \(slot 3\)"):
         await calibrate(src, MUSCLES, 1.0, src.prompt, clock=src.clock)
 
 
 async def test_muscle_specification_is_checked() -> None:
     src = ScriptedSource()
-    with pytest.raises(CalibrationError, match="both biceps and triceps"):
+    with pytest.raises(EmgCalibrationError, match="both biceps and triceps"):
         await calibrate(src, {"biceps": [1, 2], "triceps": [2]}, 1.0, src.prompt)
-    with pytest.raises(CalibrationError, match=r"outside 1\.\.16"):
+    with pytest.raises(EmgCalibrationError, match=r"outside 1\.\.16"):
         await calibrate(src, {"biceps": [17]}, 1.0, src.prompt)
-    with pytest.raises(CalibrationError, match="seconds"):
+    with pytest.raises(EmgCalibrationError, match="seconds"):
         await calibrate(src, MUSCLES, 0.0, src.prompt)
     assert src.prompts == []  # nothing asked of the user before the checks
 

@@ -1,10 +1,13 @@
 """Wire-level CyberGlove II / CyberTouch simulator on a pseudo-terminal.
 
 A :class:`GloveSimulator` owns a pty (``os.openpty``, raw mode) and speaks the binary
-protocol of ``drivers/cyberglove/protocol.py`` on its master side, so any client that opens
-the slave path — the bento-lfd driver, a third-party tool — talks to it as to a glove on a
-USB-serial port. It runs in its own thread (a ``selectors`` loop), so its timing does not
-depend on the client's event loop.
+protocol of ``drivers/cyberglove/`` (``protocol``, ``commands``, ``replies``) on its master
+side, so any client that opens the slave path — the bento-lfd driver, a third-party tool —
+talks to it as to a glove on a USB-serial port. It runs in its own thread (a ``selectors``
+loop, :mod:`.pty_thread`), so its timing does not depend on the client's event loop. The
+glove's settings and answers are :class:`~.firmware.GloveFirmware`, its sensor bytes
+:class:`~.sensors.GloveSensors`; this module runs them: commands in, the record stream's
+timing, the injections.
 
 Documented rules it enforces
 ----------------------------
@@ -92,34 +95,23 @@ SIGTERM, then prints a JSON summary line.
 from __future__ import annotations
 
 import argparse
-import concurrent.futures
-import contextlib
 import json
 import logging
 import math
 import os
-import queue
-import selectors
-import threading
 import time
-import tty
 from collections import deque
 from collections.abc import Callable, Sequence
-from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 
 from drivers.cyberglove.calibration import Calibration, default_calibration
-from drivers.cyberglove.protocol import (
-    ACTUATORS,
-    CLOCK_HZ,
-    FLAG_LETTERS,
+from drivers.cyberglove.commands import (
     Actuate,
     ActuateAll,
     Command,
     CommandParser,
-    ParameterFlags,
     Poll,
     Query,
     Reinit,
@@ -129,24 +121,19 @@ from drivers.cyberglove.protocol import (
     SetPeriod,
     StartStream,
     StopStream,
-    encode_error,
-    encode_period,
-    encode_record,
-    encode_record_error,
-    encode_reply,
-    period_words,
 )
+from drivers.cyberglove.protocol import CLOCK_HZ
+from drivers.cyberglove.replies import encode_error
 from drivers.sim.person import VirtualPerson
-from drivers.sim.serving import point_link, stop_on_signals
+from drivers.sim.serving import stop_on_signals
+
+from .firmware import GloveFirmware
+from .pty_thread import PtyThread
+from .sensors import GloveSensors
 
 __all__ = ["GloveSimulator", "main"]
 
 log = logging.getLogger(__name__)
-
-T = TypeVar("T")
-_BLOCK = 128  # records computed per vectorised call of the person model
-_INFO = b"bento-lfd CyberGlove II simulator"
-_VERSION = b"\x02\x01"
 
 #: The switches for what the sources leave open (see the module docstring).
 MID_STREAM = ("answer", "ignore", "silent")
@@ -158,6 +145,23 @@ def _choice(name: str, value: str, allowed: tuple[str, ...]) -> str:
     if value not in allowed:
         raise ValueError(f"{name} must be one of {', '.join(allowed)}; got {value!r}")
     return value
+
+
+def _check_arguments(n_sensors: int, time_scale: float, mid_stream: str, stop_reply: str,
+                     touch_reply: str, stop_lag_records: int, stop_settle_s: float) -> None:
+    """ValueError for a GloveSimulator argument out of range."""
+    if n_sensors not in (18, 22):
+        raise ValueError(f"n_sensors must be 18 or 22, got {n_sensors!r}")
+    if not (math.isfinite(time_scale) and time_scale > 0):
+        raise ValueError(f"time_scale must be > 0, got {time_scale!r}")
+    _choice("mid_stream", mid_stream, MID_STREAM)
+    _choice("stop_reply", stop_reply, STOP_REPLIES)
+    _choice("touch_reply", touch_reply, TOUCH_REPLIES)
+    if not isinstance(stop_lag_records, int) or not 0 <= stop_lag_records <= 100:
+        raise ValueError(f"stop_lag_records must be an integer 0..100, "
+                         f"got {stop_lag_records!r}")
+    if not (math.isfinite(stop_settle_s) and 0.0 <= stop_settle_s <= 10.0):
+        raise ValueError(f"stop_settle_s must be within [0, 10] s, got {stop_settle_s!r}")
 
 
 class GloveSimulator:
@@ -172,63 +176,41 @@ class GloveSimulator:
                  stop_lag_records: int = 0, stop_settle_s: float = 0.0,
                  touch_reply: str = "error",
                  clock: Callable[[], float] = time.monotonic) -> None:
-        if n_sensors not in (18, 22):
-            raise ValueError(f"n_sensors must be 18 or 22, got {n_sensors!r}")
-        if not (math.isfinite(time_scale) and time_scale > 0):
-            raise ValueError(f"time_scale must be > 0, got {time_scale!r}")
-        self.mid_stream = _choice("mid_stream", mid_stream, MID_STREAM)
-        self.stop_reply = _choice("stop_reply", stop_reply, STOP_REPLIES)
-        self.touch_reply = _choice("touch_reply", touch_reply, TOUCH_REPLIES)
-        if not isinstance(stop_lag_records, int) or not 0 <= stop_lag_records <= 100:
-            raise ValueError(f"stop_lag_records must be an integer 0..100, "
-                             f"got {stop_lag_records!r}")
-        if not (math.isfinite(stop_settle_s) and 0.0 <= stop_settle_s <= 10.0):
-            raise ValueError(f"stop_settle_s must be within [0, 10] s, got {stop_settle_s!r}")
+        _check_arguments(n_sensors, time_scale, mid_stream, stop_reply, touch_reply,
+                         stop_lag_records, stop_settle_s)
+        self.mid_stream = mid_stream
+        self.stop_reply = stop_reply
         self.stop_lag_records = stop_lag_records
         self.stop_settle_s = float(stop_settle_s)
         self.person = person if person is not None else VirtualPerson(seed)
         self.n_hw = int(n_sensors)
-        self.right_handed = bool(right_handed)
-        self.has_touch = bool(cybertouch)
         self.time_scale = float(time_scale)
         self.calibration = (calibration or default_calibration(22)).for_sensors(self.n_hw)
+        self._sensors = GloveSensors(self.person, self.calibration, self.n_hw)
         self.start_t = start_t
-        self.link = None if link is None else Path(link)
         self._clock = clock
-        self._initial_words = period_words(rate_hz)
+        self._fw = GloveFirmware(self.n_hw, right_handed=bool(right_handed),
+                                 cybertouch=bool(cybertouch), rate_hz=rate_hz,
+                                 touch_reply=touch_reply, clock=clock)
         self._initial_streaming = bool(streaming)
         # observation (written by the simulator thread, read by anyone)
         self.records_sent = 0
         self.stalled_records = 0
-        self.dropped_bytes = 0
         self.corrupted_records = 0
         self.commands: deque[Command] = deque(maxlen=1000)
         #: Commands the glove dropped (while streaming, or settling after a stop).
         self.ignored: deque[Command] = deque(maxlen=1000)
         self.dropped_replies = 0
-        self.actuator_log: list[tuple[float, tuple[int, ...]]] = []
-        self.pty_path: str | None = None
         # simulator-thread state
-        self._master: int | None = None
-        self._slave: int | None = None
-        self._sel: selectors.BaseSelector | None = None
-        self._thread: threading.Thread | None = None
-        self._calls: queue.SimpleQueue[tuple[Callable[[], Any],
-                                             concurrent.futures.Future[Any]]] = \
-            queue.SimpleQueue()
-        self._wake_r, self._wake_w = -1, -1
-        self._stopping = False
+        self._pty = PtyThread(link, on_data=self._on_bytes, due_in=self._due_in,
+                              on_wake=self._emit_due, log=log)
         self._parser = CommandParser()
-        self._reset_state()
         self._streaming = False
-        self._attached = True
+        self._lag_left: int | None = None  # records still to send after a stop
+        self._deaf_until = -math.inf  # commands before this clock time are dropped
         self._stall_until = -math.inf
         self._corrupt = 0
         self._drop_replies = 0
-        self._pose: np.ndarray | None = None
-        self._cache_key: tuple[Any, ...] | None = None
-        self._cache_j0 = 0
-        self._cache: np.ndarray = np.zeros((0, self.n_hw), np.uint8)
         self._next_j = 0
 
     # -- public API ------------------------------------------------------------------------
@@ -236,11 +218,16 @@ class GloveSimulator:
     @property
     def path(self) -> str:
         """The port path for clients: ``link`` if given, else the pty's slave path."""
-        if self.link is not None:
-            return str(self.link)
-        if self.pty_path is None:
-            raise RuntimeError("simulator not started")
-        return self.pty_path
+        return self._pty.path
+
+    @property
+    def pty_path(self) -> str | None:
+        return self._pty.pty_path
+
+    @property
+    def dropped_bytes(self) -> int:
+        """Bytes the pty could not take (nobody reading), dropped."""
+        return self._pty.dropped_bytes
 
     @property
     def streaming(self) -> bool:
@@ -248,48 +235,33 @@ class GloveSimulator:
 
     @property
     def period_words(self) -> tuple[int, int]:
-        return self._w1, self._w2
+        return self._fw.w1, self._fw.w2
 
     @property
     def period_s(self) -> float:
         """Sample period in person (glove) seconds."""
-        return self._w1 * self._w2 / CLOCK_HZ
+        return self._fw.period_s
+
+    @property
+    def actuator_log(self) -> list[tuple[float, tuple[int, ...]]]:
+        """(clock time, amplitudes) of every CyberTouch command carried out."""
+        return self._fw.actuator_log
 
     def start(self) -> str:
         """Open the pty and serve it from a background thread; returns :attr:`path`."""
-        if self._thread is not None:
+        if self._pty.running:
             raise RuntimeError("simulator already started")
         if self.start_t is None:
             self.start_t = float(self._clock())
-        self._open_pty()
-        self._wake_r, self._wake_w = os.pipe()
-        os.set_blocking(self._wake_r, False)
-        self._sel = selectors.DefaultSelector()
-        self._sel.register(self._wake_r, selectors.EVENT_READ, "wake")
-        assert self._master is not None
-        self._sel.register(self._master, selectors.EVENT_READ, "master")
+        self._pty.open()
         if self._initial_streaming:
             self._start_stream()
-        self._thread = threading.Thread(target=self._run, name="glove-sim", daemon=True)
-        self._thread.start()
+        self._pty.serve()
         return self.path
 
     def stop(self) -> None:
         """Stop serving and close the pty (idempotent)."""
-        if self._thread is None:
-            return
-        self._stopping = True
-        self._wake()
-        self._thread.join(timeout=5.0)
-        self._thread = None
-        self._close_pty()
-        for fd in (self._wake_r, self._wake_w):
-            if fd >= 0:
-                os.close(fd)
-        self._wake_r = self._wake_w = -1
-        if self._sel is not None:
-            self._sel.close()
-            self._sel = None
+        self._pty.stop()
 
     def __enter__(self) -> GloveSimulator:
         self.start()
@@ -311,7 +283,7 @@ class GloveSimulator:
         """The sensor bytes of streamed record(s) ``j``, shape ``j.shape + (N,)`` (the person
         through the inverse of the calibration; ignores :meth:`hold_pose`)."""
         ja = np.asarray(j)
-        return self._person_raw(ja * self.period_s)[..., : self._n]
+        return self._sensors.person_raw(ja * self.period_s)[..., : self._fw.n]
 
     def summary(self) -> dict[str, Any]:
         return {"records_sent": self.records_sent, "stalled_records": self.stalled_records,
@@ -324,199 +296,87 @@ class GloveSimulator:
 
     def inject_garbage(self, data: bytes) -> None:
         """Write ``data`` to the client now (between records)."""
-        self._call(lambda: self._send(bytes(data)))
+        self._pty.call(lambda: self._pty.send(bytes(data)))
 
     def corrupt_records(self, n: int = 1) -> None:
         """Put a NUL in the middle of each of the next ``n`` streamed records."""
         def f() -> None:
             self._corrupt += int(n)
-        self._call(f)
+        self._pty.call(f)
 
     def drop_replies(self, n: int = 1) -> None:
         """Lose the next ``n`` answers to commands on the line (the commands are carried out)."""
         def f() -> None:
             self._drop_replies += int(n)
-        self._call(f)
+        self._pty.call(f)
 
     def stall(self, seconds: float) -> None:
         """Send no record for ``seconds`` of clock time (records due meanwhile are lost)."""
         def f() -> None:
             self._stall_until = self._clock() + float(seconds)
-        self._call(f)
+        self._pty.call(f)
 
     def unplug(self) -> None:
         """The port vanishes: close the pty (clients' reads fail), remove the link."""
-        self._call(self._unplug)
+        self._pty.call(self._unplug)
 
     def replug(self) -> str:
         """A new port appears (a power-cycled glove: idle, default settings)."""
-        return self._call(self._replug)
+        return self._pty.call(self._replug)
 
     def detach_glove(self) -> None:
         """The glove comes off its interface: ``?G`` → 1, polls and streams → ``e g``."""
         def f() -> None:
-            self._attached = False
-        self._call(f)
+            self._fw.attached = False
+        self._pty.call(f)
 
     def attach_glove(self) -> None:
         def f() -> None:
-            self._attached = True
-        self._call(f)
+            self._fw.attached = True
+        self._pty.call(f)
 
     def hold_pose(self, angles: Sequence[float] | np.ndarray | None) -> None:
         """Report fixed ``angles`` (rad, n_sensors) instead of the person (None: person)."""
-        pose = None
-        if angles is not None:
-            pose = self.calibration.inverse(np.asarray(angles, dtype=np.float64))
-            if pose.shape != (self.n_hw,):
-                raise ValueError(f"hold_pose needs {self.n_hw} angles, got {pose.shape}")
+        pose = None if angles is None else self._sensors.pose_raw(angles)
 
         def f() -> None:
-            self._pose = pose
-        self._call(f)
+            self._sensors.pose = pose
+        self._pty.call(f)
 
-    # -- thread plumbing -------------------------------------------------------------------
+    # -- in the serving thread -------------------------------------------------------------
 
-    def _call(self, fn: Callable[[], T]) -> T:
-        if self._thread is None or threading.current_thread() is self._thread:
-            return fn()
-        fut: concurrent.futures.Future[T] = concurrent.futures.Future()
-        self._calls.put((fn, fut))
-        self._wake()
-        return fut.result(timeout=5.0)
+    def _due_in(self) -> float | None:
+        """How long the serving thread may sleep: until the next record is due."""
+        if not self._streaming:
+            return None
+        return max(0.0, self._due(self._next_j) - self._clock())
 
-    def _wake(self) -> None:
-        if self._wake_w >= 0:
-            with contextlib.suppress(BlockingIOError, OSError):
-                os.write(self._wake_w, b"x")
-
-    def _run(self) -> None:
-        assert self._sel is not None
-        try:
-            while not self._stopping:
-                timeout = None
-                if self._streaming:
-                    timeout = max(0.0, self._due(self._next_j) - self._clock())
-                for key, _ in self._sel.select(timeout):
-                    if key.data == "wake":
-                        self._run_calls()
-                    elif key.data == "master":
-                        self._on_master()
-                self._emit_due()
-        except Exception:  # keep a traceback in the log; the client sees a dead glove
-            log.exception("glove simulator crashed")
-        finally:
-            self._run_calls()
-
-    def _run_calls(self) -> None:
-        try:
-            while True:
-                os.read(self._wake_r, 4096)
-        except (BlockingIOError, OSError):
-            pass
-        while True:
-            try:
-                fn, fut = self._calls.get_nowait()
-            except queue.Empty:
-                return
-            try:
-                fut.set_result(fn())
-            except BaseException as exc:
-                fut.set_exception(exc)
-
-    # -- pty ---------------------------------------------------------------------------------
-
-    def _open_pty(self) -> None:
-        master, slave = os.openpty()
-        tty.setraw(slave)  # no echo, no line discipline: Ctrl-C and NUL are data
-        os.set_blocking(master, False)
-        self._master, self._slave = master, slave
-        self.pty_path = os.ttyname(slave)
-        if self.link is not None:
-            point_link(self.link, self.pty_path)
-        log.info("glove simulator on %s", self.path)
-
-    def _close_pty(self) -> None:
-        for fd in (self._master, self._slave):
-            if fd is not None:
-                with contextlib.suppress(OSError):
-                    os.close(fd)
-        self._master = self._slave = None
-        if self.link is not None:
-            self.link.unlink(missing_ok=True)
+    def _on_bytes(self, data: bytes) -> None:
+        for cmd in self._parser.feed(data):
+            self.commands.append(cmd)
+            self._handle(cmd)
 
     def _unplug(self) -> None:
-        if self._master is None:
+        if not self._pty.unplug():
             return
-        if self._sel is not None:
-            self._sel.unregister(self._master)
-        self._close_pty()
         self._streaming = False
         self._lag_left = None
         self._parser = CommandParser()
 
     def _replug(self) -> str:
         self._unplug()
-        self._open_pty()
-        if self._sel is not None:
-            assert self._master is not None
-            self._sel.register(self._master, selectors.EVENT_READ, "master")
+        self._pty.replug()
         self._reset_state()
         return self.path
-
-    def _send(self, data: bytes) -> None:
-        if self._master is None:
-            return
-        try:
-            n = os.write(self._master, data)
-        except BlockingIOError:
-            n = 0
-        except OSError:
-            n = 0
-        if n < len(data):
-            self.dropped_bytes += len(data) - n
-
-    def _on_master(self) -> None:
-        assert self._master is not None
-        try:
-            data = os.read(self._master, 4096)
-        except (BlockingIOError, InterruptedError):
-            return
-        except OSError as exc:
-            log.debug("glove simulator: read failed: %s", exc)
-            return
-        for cmd in self._parser.feed(data):
-            self.commands.append(cmd)
-            self._handle(cmd)
 
     # -- glove state -----------------------------------------------------------------------
 
     def _reset_state(self) -> None:
-        self._n = self.n_hw
-        self._flags = dict.fromkeys(FLAG_LETTERS, 0)
-        self._baud_div = 0
-        self._mask = self._hw_mask()
-        self._w1, self._w2 = self._initial_words
-        self._amps = [0] * len(ACTUATORS)
+        """A glove just switched on: default settings, not streaming."""
+        self._fw.reset()
         self._streaming = False
-        self._lag_left: int | None = None  # records still to send after a stop
-        self._deaf_until = -math.inf  # commands before this clock time are dropped
-
-    def _hw_mask(self) -> bytes:
-        bits = (1 << self.n_hw) - 1
-        return bits.to_bytes(3, "little")
-
-    def _param_flags(self) -> bytes:
-        f = self._flags
-        return ParameterFlags(
-            glove_in=self._attached, light_on=bool(f["L"]), binary_sync=bool(f["Y"]),
-            include_status=bool(f["U"]), switch_controls_light=bool(f["J"]),
-            digital_filter=bool(f["F"]), include_timestamp=bool(f["D"]),
-            right_hand=self.right_handed, glove_valid=self._attached,
-            quantised=bool(f["Q"]), cybertouch=self.has_touch).encode()
-
-    def _record_len(self) -> int:
-        return 2 + self._n + 5 * self._flags["D"] + self._flags["U"]
+        self._lag_left = None
+        self._deaf_until = -math.inf
 
     def _handle(self, cmd: Command) -> None:
         if isinstance(cmd, StopStream):
@@ -533,12 +393,12 @@ class GloveSimulator:
             self._drop_replies -= 1
             self.dropped_replies += 1
             return
-        self._send(reply)
+        self._pty.send(reply)
 
     def _stop(self, cmd: StopStream) -> None:
         if self.stop_reply != "none":
             tail = {"echo": b"", "nul": b"\0", "crlf": b"\r\n\0"}[self.stop_reply]
-            self._send(cmd.encode() + tail)
+            self._pty.send(cmd.encode() + tail)
         if not self._streaming or self._lag_left is not None:
             return
         if self.stop_lag_records > 0:
@@ -559,71 +419,24 @@ class GloveSimulator:
         if isinstance(cmd, Poll):
             return self._poll()
         if isinstance(cmd, Query):
-            return self._query(cmd.letter)
+            return self._fw.query(cmd.letter)
         if isinstance(cmd, SetByte):
-            return self._set_byte(cmd)
+            return self._fw.set_byte(cmd)
         if isinstance(cmd, SetMask):
-            self._mask = cmd.mask
-            return b"M\0"
+            return self._fw.set_mask(cmd.mask)
         if isinstance(cmd, SetPeriod):
-            ticks = cmd.w1 * cmd.w2
-            if ticks < 10 * self._record_len():  # faster than the 115200-baud line
+            if not self._fw.period_fits(cmd.w1, cmd.w2):
                 return encode_error("s", b"T")
-            self._w1, self._w2 = cmd.w1, cmd.w2
-            self._invalidate()
-            if self._streaming:
+            self._fw.w1, self._fw.w2 = cmd.w1, cmd.w2
+            if self._streaming:  # the stream goes on, on the new grid
                 self._start_stream()
             return b"T\0"
         if isinstance(cmd, Actuate | ActuateAll):
-            return self._actuate(cmd)
+            return self._fw.actuate(cmd)
         if isinstance(cmd, Restart | Reinit):
             self._reset_state()
             return b"^" + (b"R" if isinstance(cmd, Restart) else b"I") + b"\r\n\0"
         return encode_error("?")
-
-    def _query(self, letter: str) -> bytes:
-        echo = b"?" + letter.encode("latin-1")
-        values: dict[str, bytes] = {
-            "S": bytes([self.n_hw]), "N": bytes([self._n]),
-            "G": bytes([3 if self._attached else 1]), "R": bytes([int(self.right_handed)]),
-            "P": self._param_flags(), "T": encode_period(self._w1, self._w2),
-            "M": self._mask, "K": self._hw_mask(), "B": bytes([self._baud_div]),
-            "V": _VERSION, "i": _INFO,
-            **{c: bytes([v]) for c, v in self._flags.items()},
-        }
-        if self.has_touch:
-            values["A"] = bytes(self._amps)
-        if letter not in values:
-            return encode_error("?", echo)
-        return encode_reply(echo, values[letter])
-
-    def _set_byte(self, cmd: SetByte) -> bytes:
-        echo = cmd.letter.encode()
-        if cmd.letter == "N":
-            if not 1 <= cmd.value <= self.n_hw:
-                return encode_error("n", echo)
-            self._n = cmd.value
-            self._invalidate()
-        elif cmd.letter == "B":
-            self._baud_div = cmd.value
-        else:
-            if cmd.value not in (0, 1):
-                return encode_error("n", echo)
-            self._flags[cmd.letter] = cmd.value
-        return encode_reply(echo)
-
-    def _actuate(self, cmd: Actuate | ActuateAll) -> bytes:
-        if not self.has_touch:  # nothing moves, whatever it answers
-            return {"error": encode_error("?"), "ack": b"A\0", "none": b""}[self.touch_reply]
-        if isinstance(cmd, ActuateAll):
-            self._amps = list(cmd.amplitudes)
-        else:
-            if any(i >= len(ACTUATORS) for i, _ in cmd.pairs):
-                return encode_error("n", b"A")
-            for i, a in cmd.pairs:
-                self._amps[i] = a
-        self.actuator_log.append((self._clock(), tuple(self._amps)))
-        return encode_reply(b"A")
 
     # -- records ---------------------------------------------------------------------------
 
@@ -638,38 +451,10 @@ class GloveSimulator:
         pt = (self._clock() - self.start_t) * self.time_scale
         self._next_j = math.ceil(pt / self.period_s - 1e-9)
 
-    def _invalidate(self) -> None:
-        self._cache_key = None
-
-    def _person_raw(self, pts: np.ndarray) -> np.ndarray:
-        angles = self.person.glove(pts, self.n_hw)
-        return self.calibration.inverse(angles)
-
-    def _raw(self, j: int) -> np.ndarray:
-        """Sensor bytes of grid record ``j`` (the first N of the glove's sensors)."""
-        if self._pose is not None:
-            return self._pose[: self._n]
-        key = (self._w1, self._w2, self._n)
-        if key != self._cache_key or not self._cache_j0 <= j < self._cache_j0 + len(
-                self._cache):
-            self._cache_key, self._cache_j0 = key, j
-            pts = (j + np.arange(_BLOCK)) * self.period_s
-            self._cache = self._person_raw(pts)[:, : self._n]
-        return self._cache[j - self._cache_j0]
-
-    def _record(self, kind: str, raw: np.ndarray, ticks: int) -> bytes:
-        if not self._attached:
-            return encode_record_error("g", kind)
-        return encode_record(
-            raw.tobytes(), kind=kind,
-            timestamp=ticks % (1 << 32) if self._flags["D"] else None,
-            status=(1 | self._flags["L"] << 2) if self._flags["U"] else None)
-
     def _poll(self) -> bytes:
         pt = self.person_time(self._clock())
-        raw = self._pose[: self._n] if self._pose is not None else \
-            self._person_raw(np.array([pt]))[0, : self._n]
-        return self._record("G", raw, round(pt * CLOCK_HZ))
+        raw = self._sensors.raw_at(pt, self._fw.n)
+        return self._fw.record("G", raw, round(pt * CLOCK_HZ))
 
     def _emit_due(self) -> None:
         if not self._streaming:
@@ -688,13 +473,14 @@ class GloveSimulator:
         if self._due(j) < self._stall_until:
             self.stalled_records += 1
             return
-        data = self._record("S", self._raw(j), j * self._w1 * self._w2)
-        if self._corrupt > 0 and self._attached:
+        fw = self._fw
+        data = fw.record("S", self._sensors.grid_raw(j, self.period_words, fw.n), j * fw.w1 * fw.w2)
+        if self._corrupt > 0 and fw.attached:
             self._corrupt -= 1
             self.corrupted_records += 1
             mid = len(data) // 2
             data = data[:mid] + b"\0" + data[mid + 1:]
-        self._send(data)
+        self._pty.send(data)
         self.records_sent += 1
 
 

@@ -19,7 +19,8 @@ import pytest
 
 from daemon.config import Config, from_mapping
 from daemon.core.controller import Mode
-from daemon.core.runtime import Daemon, RunOptions, StartupError
+from daemon.core.runtime import Daemon
+from daemon.core.startup import RunOptions, StartupError
 from daemon.devices.simulated import person_for
 from drivers.sim.fakes import fakes_from_config
 from policy.emg import EmgNormalisation
@@ -43,7 +44,7 @@ def _daemon(cfg: Config, tmp_path: Path) -> Daemon:
     # The check is the configuration's: in-process fakes stand in for the devices.
     sim_cfg = dataclasses.replace(cfg, emg=dataclasses.replace(cfg.emg, driver="sim"))
     arm, emg, glove = fakes_from_config(sim_cfg, person_for(sim_cfg, 0))
-    from daemon.core.runtime import Devices
+    from daemon.devices.registry import Devices
 
     return Daemon(cfg, Devices(arm, emg, glove), RunOptions(mode=Mode.RECORD, duration_s=1.0,
                                                             record_dir=tmp_path / "rec"))

@@ -190,7 +190,7 @@ def test_out_of_range_or_odd_cells_are_clear_errors(files: dict, name: str, edit
 
 def _recording(files: dict, name: str) -> Path:
     """A recording whose tick stream holds the training demonstration."""
-    from daemon.recording.recorder import Recorder
+    from daemon.recording.writer import Recorder
     from policy.demonstration import read_csv
 
     demo = read_csv(files["train"])
@@ -258,11 +258,32 @@ def test_a_closed_stdout_exits_quietly(files: dict, command: str) -> None:
 
 def test_a_broken_pipe_elsewhere_is_still_an_internal_error(
         monkeypatch: pytest.MonkeyPatch, capfd: pytest.CaptureFixture[str]) -> None:
-    import daemon.app.cli as cli
+    from daemon.app.commands import probe
 
     def broken(args: object) -> int:
         raise BrokenPipeError(32, "Broken pipe")  # e.g. a device socket, not stdout
 
-    monkeypatch.setattr(cli, "cmd_probe", broken)
+    monkeypatch.setattr(probe, "run", broken)
     assert main(["probe"]) == 1
     assert "internal error: BrokenPipeError" in capfd.readouterr().err
+
+
+# ---- the parser: one module per command ------------------------------------------------------
+
+def test_each_command_is_its_own_module_in_help_order() -> None:
+    import argparse
+
+    from daemon.app import cli
+
+    names = ["demo", "run", "train", "evaluate", "export", "probe", "simulate", "calibrate",
+             "status"]
+    assert [m.__name__.rsplit(".", 1)[1] for m in cli.COMMANDS] == names
+    parser = cli.build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    assert list(sub.choices) == names
+    minimal = {"train": ["d.csv", "--out", "w.npz"], "evaluate": ["d.csv", "--weights", "w"],
+               "export": ["rec", "--out", "e.csv"], "simulate": ["arm"],
+               "calibrate": ["emg"]}
+    for module, name in zip(cli.COMMANDS, names, strict=True):
+        args = parser.parse_args([name, *minimal.get(name, [])])
+        assert args.func is module.run, name

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import pytest
 
-from drivers.dynamixel.arm import RAD_PER_TICK, Units
+from drivers.dynamixel.units import RAD_PER_TICK, Units
 from drivers.sim.dynamixel.servo_bus import ServoBusSimulator
 
 BIN = shutil.which("bento-lfd") or str(Path(sys.executable).with_name("bento-lfd"))
@@ -34,7 +34,7 @@ LOOKAHEAD_S = 0.12  # arm.lookahead_s, the default
 DRIVER = """
 import asyncio, sys
 import numpy as np
-from drivers.dynamixel.arm import BentoArm
+from drivers.dynamixel.driver import BentoArm
 
 async def main(port, protocol, watchdog):
     arm = BentoArm(port, protocol=protocol, margin_s=0.012, watchdog_s=watchdog,

@@ -14,15 +14,17 @@ import numpy as np
 import pytest
 from daemon_kit import until
 
+from daemon.app.status_client import query
 from daemon.config import Config, from_mapping
 from daemon.core.controller import Mode
-from daemon.core.runtime import Daemon, Devices, RunOptions
-from daemon.core.status_server import query
-from daemon.devices.registry import build
+from daemon.core.runtime import Daemon
+from daemon.core.startup import RunOptions
+from daemon.devices.registry import Devices, build
 from daemon.devices.simulated import can_drive_specs, person_for
-from daemon.recording.recorder import read_session
+from daemon.recording.reader import read_session
 from drivers.canopen import cia402, protocol
-from drivers.sim.canopen.drives import CanDriveSimulator, Quirks
+from drivers.sim.canopen.simulator import CanDriveSimulator
+from drivers.sim.canopen.spec import Quirks
 from drivers.sim.fakes import fakes_from_config
 
 _channels = itertools.count()

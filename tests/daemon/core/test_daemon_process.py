@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from daemon.recording.recorder import read_session
+from daemon.recording.reader import read_session
 
 BIN = shutil.which("bento-lfd") or str(Path(sys.executable).with_name("bento-lfd"))
 

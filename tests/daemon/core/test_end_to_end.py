@@ -11,10 +11,11 @@ import pytest
 
 from daemon.config import from_mapping
 from daemon.core.controller import Mode
-from daemon.core.runtime import Daemon, Devices, RunOptions
-from daemon.devices.registry import build
+from daemon.core.runtime import Daemon
+from daemon.core.startup import RunOptions
+from daemon.devices.registry import Devices, build
 from daemon.devices.simulated import person_for
-from daemon.recording.recorder import read_session
+from daemon.recording.reader import read_session
 from drivers.sim.dynamixel.servo_bus import ServoBusSimulator
 from drivers.sim.fakes import fakes_from_config
 
@@ -77,7 +78,7 @@ STRICT_2 = {
 @pytest.mark.parametrize("variant", list(STRICT_2))
 async def test_protocol_2_record_and_deploy_against_the_strict_simulator(
         tmp_path: Path, variant: str, trained_weights) -> None:
-    from drivers.dynamixel.arm import P2_INDIRECT_RANGE
+    from drivers.dynamixel.dialect2 import P2_INDIRECT_RANGE
 
     sim = ServoBusSimulator(2, return_delay_us=0, **STRICT_2[variant])
     port = sim.start()
@@ -142,7 +143,7 @@ def test_probe_reports_every_servo(tmp_path: Path, protocol: int,
 @pytest.mark.parametrize("protocol", [1, 2])
 async def test_servo_overload_latches_and_clears_through_the_status_socket(
         tmp_path: Path, protocol: int) -> None:
-    from daemon.core.status_server import query
+    from daemon.app.status_client import query
 
     sim = ServoBusSimulator(protocol, return_delay_us=0)
     port = sim.start()
@@ -223,7 +224,7 @@ async def test_record_mode_through_the_servo_bus_and_the_glove_on_ptys(tmp_path:
 
     rows = np.isfinite(t["target_wrist_flex"])
     assert rows.sum() > 50
-    person_t = t["t"][rows] + (daemon._t0 - t0)
+    person_t = t["t"][rows] + (daemon.t0 - t0)
     pose = person.glove(person_t, 18)
     want = target_map(cfg).map(pose[:, 16], person.wrist_roll(person_t),
                                pose[:, list(cfg.targets.finger_sensors)].mean(axis=1))

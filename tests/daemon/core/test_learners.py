@@ -13,7 +13,9 @@ from daemon.app.synthetic import generate_demonstration
 from daemon.config import Config, from_mapping
 from daemon.core import learners
 from daemon.core.controller import Mode
-from daemon.core.runtime import Daemon, Devices, RunOptions, StartupError
+from daemon.core.runtime import Daemon
+from daemon.core.startup import RunOptions, StartupError
+from daemon.devices.registry import Devices
 from daemon.devices.simulated import person_for
 from drivers.sim.fakes import fakes_from_config
 from policy.acrl import UPDATE_FORM

@@ -19,10 +19,10 @@ import numpy as np
 import pytest
 from daemon_kit import make_cfg, make_daemon, run_with, ticks, until
 
-from daemon.core import learners, runtime
+from daemon.app.status_client import query
+from daemon.core import learners, offload
 from daemon.core.controller import Mode
-from daemon.core.status_server import query
-from daemon.recording.recorder import read_session
+from daemon.recording.reader import read_session
 from drivers.base import DeviceTimeout
 
 
@@ -75,7 +75,7 @@ def blocking_fifo(path: Path, release_after_s: float = 20.0) -> Iterator[Path]:
 
 async def test_a_mode_switch_reads_the_weights_off_the_loop_and_holds_meanwhile(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(runtime, "FILE_TIMEOUT_S", 1.0)
+    monkeypatch.setattr(offload, "FILE_TIMEOUT_S", 1.0)
     cfg = make_cfg(tmp_path)
     with blocking_fifo(tmp_path / "w.npz") as fifo:
         daemon, _ = make_daemon(cfg, Mode.RECORD, None, tmp_path, weights=fifo)
@@ -91,10 +91,10 @@ async def test_a_mode_switch_reads_the_weights_off_the_loop_and_holds_meanwhile(
             await asyncio.sleep(0.1)
             n0 = daemon.tick_sched.stats().ticks
             seen["status"] = await asyncio.wrap_future(asked)
-            seen["from"] = daemon._rel(daemon.core.clock())  # loading, as that reply says
+            seen["from"] = daemon.session_time(daemon.clock())  # loading, as that reply says
             await until(lambda: daemon.tick_sched.stats().ticks > n0 + 5, timeout=5)
             seen["reply"] = await request
-            seen["to"] = daemon._rel(daemon.core.clock())
+            seen["to"] = daemon.session_time(daemon.clock())
             n1 = daemon.tick_sched.stats().ticks
             await until(lambda: daemon.tick_sched.stats().ticks > n1 + 15)
             daemon.request_stop()
@@ -116,7 +116,7 @@ async def test_a_mode_switch_reads_the_weights_off_the_loop_and_holds_meanwhile(
 
 async def test_a_reload_reads_the_file_off_the_loop(tmp_path: Path,
                                                     monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(runtime, "FILE_TIMEOUT_S", 1.0)
+    monkeypatch.setattr(offload, "FILE_TIMEOUT_S", 1.0)
     cfg = make_cfg(tmp_path)
     with blocking_fifo(tmp_path / "c.toml") as fifo:
         daemon, _ = make_daemon(cfg, Mode.RECORD, None, tmp_path)
@@ -126,7 +126,7 @@ async def test_a_reload_reads_the_file_off_the_loop(tmp_path: Path,
         async def script() -> None:
             await until(lambda: daemon.tick_sched.stats().ticks > 5)
             asked = ask_from_a_thread(daemon.status_path, 0.3)
-            daemon.config.reload()
+            daemon.reload()
             seen["status"] = await asyncio.wrap_future(asked)  # answered while it reads
             await asyncio.sleep(1.5)  # the read gives up after FILE_TIMEOUT_S
             daemon.request_stop()
@@ -149,7 +149,7 @@ async def test_a_refused_reload_is_an_event_and_changes_nothing(tmp_path: Path) 
     async def script() -> None:
         await until(lambda: daemon.tick_sched.stats().ticks > 5)
         f.write_text(f.read_text() + "[elbow]\ndeadband = 1.0\n")
-        daemon.config.reload()
+        daemon.reload()
         await asyncio.sleep(0.5)
         daemon.request_stop()
 
@@ -231,7 +231,7 @@ async def test_concurrent_mode_requests_each_get_a_definitive_reply(tmp_path: Pa
     applied = [r for r in replies if r["result"] == "applied"]
     events = [e for e in read_session(tmp_path / "rec").events if e["kind"] == "mode"]
     assert len(events) == len(applied)
-    assert str(daemon.core.controller.mode) == events[-1]["new"]
+    assert str(daemon.controller.mode) == events[-1]["new"]
 
 
 async def test_repeated_no_op_requests_do_not_flood_the_event_log(tmp_path: Path) -> None:
@@ -264,7 +264,7 @@ async def test_online_learning_is_checkpointed_and_status_says_when(tmp_path: Pa
 
     async def script() -> None:
         await until(lambda: weights.exists(), timeout=20)
-        await until(lambda: daemon.core.status_server()["learning"]["checkpoint"] is not None)
+        await until(lambda: daemon.status()["learning"]["checkpoint"] is not None)
         seen["status"] = await query(daemon.status_path, {"cmd": "status"})
         daemon.request_stop()
 

@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 from daemon_kit import make_cfg, make_daemon, run_with, ticks, until
 
+from daemon.app.status_client import query
 from daemon.config import Config, from_mapping
 from daemon.core import learners
 from daemon.core.controller import MODE_NAMES, Mode
-from daemon.core.runtime import StartupError
 from daemon.core.safety import Reason
-from daemon.core.status_server import query
-from daemon.recording.recorder import read_session
+from daemon.core.startup import StartupError
+from daemon.recording.reader import read_session
 from drivers.base import DeviceFault
 
 
@@ -204,7 +204,7 @@ async def test_bug_in_the_control_path_stops_motion_and_exits_1(tmp_path: Path) 
     cfg = make_cfg(tmp_path)
     daemon, dev = make_daemon(cfg, Mode.RECORD, 5.0, tmp_path)
     calls = {"n": 0}
-    real = daemon.core.controller.tick
+    real = daemon.controller.tick
 
     def broken(*args: Any, **kw: Any) -> Any:
         calls["n"] += 1
@@ -212,7 +212,7 @@ async def test_bug_in_the_control_path_stops_motion_and_exits_1(tmp_path: Path) 
             raise ZeroDivisionError("bug")
         return real(*args, **kw)
 
-    daemon.core.controller.tick = broken  # type: ignore[method-assign]
+    daemon.controller.tick = broken  # type: ignore[method-assign]
     summary = await run_with(daemon)
     assert summary.exit_code == 1
     assert any("ZeroDivisionError" in e for e in summary.errors)
@@ -260,7 +260,7 @@ async def test_sighup_reload_applies_safe_changes_and_refuses_the_rest(
         f.write_text(f'[daemon]\nstate_dir = "{state}"\n[elbow]\ngain = 1.0\n'
                      '[safety]\nmax_velocity = 1.5\n[arm]\nport = "/dev/ttyUSB9"\n'
                      '[arm.joints.hand]\nmax_rad = 4.29\n[policy]\ntilings = 32\n')
-        daemon.config.reload()
+        daemon.reload()
 
     with caplog.at_level("INFO"):
         await run_with(daemon, script)
@@ -357,4 +357,4 @@ async def test_missed_arm_reads_never_poison_online_learning(tmp_path: Path) -> 
     setup = learners.setup_from_config(cfg)
     bank, _meta = learners.load(weights, setup)
     assert np.isfinite(bank.data).all() and np.isfinite(bank.scal).all()
-    assert daemon.core.controller.updates > 40
+    assert daemon.controller.updates > 40

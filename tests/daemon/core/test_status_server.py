@@ -15,12 +15,11 @@ from typing import Any
 import numpy as np
 import pytest
 
+from daemon.app.status_client import StatusUnavailable, query
 from daemon.core.status_server import (
     MAX_LINE,
     StatusServer,
     StatusServerError,
-    StatusUnavailable,
-    query,
     resolve_socket_path,
 )
 

@@ -10,7 +10,8 @@ import pytest
 
 from daemon.config import Config
 from daemon.recording.export import demonstration_from_recording, export_csv
-from daemon.recording.recorder import Recorder, RecordingError
+from daemon.recording.format import RecordingError
+from daemon.recording.writer import Recorder
 from policy.demonstration import read_csv
 
 JOINTS = ("wrist_flex", "hand")
@@ -199,7 +200,9 @@ def daemon_recording(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Co
 
     from daemon.config import from_mapping
     from daemon.core.controller import Mode
-    from daemon.core.runtime import Daemon, Devices, RunOptions
+    from daemon.core.runtime import Daemon
+    from daemon.core.startup import RunOptions
+    from daemon.devices.registry import Devices
     from daemon.devices.simulated import person_for
     from drivers.sim.fakes import fakes_from_config
 
@@ -231,7 +234,7 @@ def test_a_daemon_recording_without_its_manifest_reads_and_exports_the_same(
         tmp_path: Path, daemon_recording: tuple[Path, Config], damage: str,
         caplog: pytest.LogCaptureFixture) -> None:
     from daemon.recording.export import demonstration_checks
-    from daemon.recording.recorder import read_session
+    from daemon.recording.reader import read_session
 
     rec, cfg = daemon_recording
     joints = list(cfg.policy.joints)

@@ -20,19 +20,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import daemon.recording.recorder as recorder_mod
-from daemon.recording.recorder import (
-    DROP_EVENT,
-    MAGIC,
-    Recorder,
-    RecordingError,
-    encode_chunk,
-    is_recording,
-    read_events,
-    read_manifest,
-    read_session,
-    read_stream,
-)
+import daemon.recording.buffers as buffers_mod
+import daemon.recording.format as format_mod
+from daemon.recording.format import MAGIC, RecordingError, encode_chunk
+from daemon.recording.manifest import is_recording, read_manifest
+from daemon.recording.reader import Session, read_events, read_session, read_stream
+from daemon.recording.writer import DROP_EVENT, Recorder
 
 REPO = Path(__file__).resolve().parents[3]
 TICK = [("t", "<f8"), ("n", "<i8"), ("x", "<f8")]
@@ -157,7 +150,7 @@ def test_documented_format_parses_with_struct_alone(tmp_path: Path) -> None:
     assert len(parts) >= 2
     np.testing.assert_array_equal(np.concatenate(parts), _tick_rows(0, 50))
     # The module docstring's minimal reader is runnable as written.
-    doc = recorder_mod.__doc__ or ""
+    doc = format_mod.__doc__ or ""
     snippet = doc.split("A minimal reader with numpy only", 1)[1].split("::", 1)[1]
     code = textwrap.dedent("\n".join(
         line for line in snippet.splitlines() if not line or line.startswith("    ")))
@@ -176,7 +169,7 @@ def test_documented_format_parses_with_struct_alone(tmp_path: Path) -> None:
 
 
 def test_many_chunks(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(recorder_mod, "MAX_CHUNK_BYTES", 24 * 7)  # 7 rows a chunk
+    monkeypatch.setattr(buffers_mod, "MAX_CHUNK_BYTES", 24 * 7)  # 7 rows a chunk
     d = tmp_path / "rec"
     with Recorder(d, {}, flush_s=0.01) as rec:
         s = rec.stream("tick", TICK, 2000)
@@ -347,7 +340,7 @@ def test_garbage_between_chunks_is_skipped(damaged_dir: Path, at: int, garbage: 
 
 def test_corrupt_middle_chunk_in_a_real_recording(tmp_path: Path,
                                                   monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(recorder_mod, "MAX_CHUNK_BYTES", 24 * 10)
+    monkeypatch.setattr(buffers_mod, "MAX_CHUNK_BYTES", 24 * 10)
     d = tmp_path / "rec"
     with Recorder(d, {}) as rec:
         rec.stream("tick", TICK).append(_tick_rows(0, 100))  # 10 chunks of 10 rows
@@ -450,7 +443,7 @@ def _session_dir(d: Path) -> Path:
     return d
 
 
-def _same_session(a: recorder_mod.Session, b: recorder_mod.Session) -> None:
+def _same_session(a: Session, b: Session) -> None:
     assert list(a.streams) == list(b.streams)  # declaration order too
     for name in a.streams:
         assert a.streams[name].dtype == b.streams[name].dtype, name
@@ -484,7 +477,7 @@ def test_a_lost_or_damaged_manifest_reads_from_the_stream_headers(
     else:
         path.write_bytes(path.read_bytes()[:len(path.read_bytes()) // 2] if what == "half"
                          else what)
-    caplog.set_level("WARNING", logger="daemon.recording.recorder")
+    caplog.set_level("WARNING", logger="daemon.recording")
     back = read_session(d)
     _same_session(original, back)
     assert back.ok and back.manifest_source == "stream headers"
@@ -525,7 +518,7 @@ def test_the_stream_header_overrules_a_wrong_manifest_schema(
     m["streams"]["tick"]["record_size"] = 20
     m["streams"]["emg"]["record_size"] = 3  # inconsistent: unusable
     (d / "manifest.json").write_text(json.dumps(m))
-    caplog.set_level("WARNING", logger="daemon.recording.recorder")
+    caplog.set_level("WARNING", logger="daemon.recording")
     back = read_session(d)
     _same_session(original, back)
     assert back.manifest_source == "manifest.json"
@@ -616,7 +609,7 @@ def test_a_renamed_stream_file_is_found_by_its_header(tmp_path: Path) -> None:
 def test_a_failed_append_never_cuts_into_the_stream_header(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """The cut-back after a failed write stops at the header, not at offset 0."""
-    real = recorder_mod._append_bytes
+    real = buffers_mod._append_bytes
     plan = {"fail": 1}
 
     def append(fd: int, data: bytes) -> None:
@@ -626,7 +619,7 @@ def test_a_failed_append_never_cuts_into_the_stream_header(
             raise OSError(28, "No space left on device")
         real(fd, data)
 
-    monkeypatch.setattr(recorder_mod, "_append_bytes", append)
+    monkeypatch.setattr(buffers_mod, "_append_bytes", append)
     d = tmp_path / "rec"
     with Recorder(d, {}, flush_s=0.01) as rec:
         s = rec.stream("tick", TICK, 25)
@@ -650,7 +643,7 @@ def test_a_failed_append_never_cuts_into_the_stream_header(
 def stalled_writer(monkeypatch: pytest.MonkeyPatch):
     """Make the writer thread hang inside its first file write until released."""
     entered, release = threading.Event(), threading.Event()
-    real = recorder_mod._append_bytes
+    real = buffers_mod._append_bytes
 
     def stalled(fd: int, data: bytes) -> None:
         entered.set()
@@ -658,7 +651,7 @@ def stalled_writer(monkeypatch: pytest.MonkeyPatch):
             raise OSError("test never released the writer")
         real(fd, data)
 
-    monkeypatch.setattr(recorder_mod, "_append_bytes", stalled)
+    monkeypatch.setattr(buffers_mod, "_append_bytes", stalled)
     yield entered, release
     release.set()
 
@@ -722,7 +715,7 @@ def test_append_never_waits_for_the_writer(tmp_path: Path, stalled_writer) -> No
 
 def test_write_errors_are_retried_without_loss(tmp_path: Path,
                                                monkeypatch: pytest.MonkeyPatch) -> None:
-    real = recorder_mod._append_bytes
+    real = buffers_mod._append_bytes
     fails = {"left": 3}
 
     def flaky(fd: int, data: bytes) -> None:
@@ -732,7 +725,7 @@ def test_write_errors_are_retried_without_loss(tmp_path: Path,
             raise OSError(28, "No space left on device")
         real(fd, data)
 
-    monkeypatch.setattr(recorder_mod, "_append_bytes", flaky)
+    monkeypatch.setattr(buffers_mod, "_append_bytes", flaky)
     d = tmp_path / "rec"
     with Recorder(d, {}, flush_s=0.01) as rec:
         s = rec.stream("tick", TICK, 25)
@@ -751,7 +744,7 @@ def test_write_errors_are_retried_without_loss(tmp_path: Path,
 
 def test_a_write_that_fails_at_close_is_retried(tmp_path: Path,
                                                 monkeypatch: pytest.MonkeyPatch) -> None:
-    real = recorder_mod._append_bytes
+    real = buffers_mod._append_bytes
     state = {"closing": False, "fails": 2}
 
     def flaky(fd: int, data: bytes) -> None:
@@ -760,7 +753,7 @@ def test_a_write_that_fails_at_close_is_retried(tmp_path: Path,
             raise OSError(5, "Input/output error")
         real(fd, data)
 
-    monkeypatch.setattr(recorder_mod, "_append_bytes", flaky)
+    monkeypatch.setattr(buffers_mod, "_append_bytes", flaky)
     d = tmp_path / "rec"
     rec = Recorder(d, {}, flush_s=60.0)  # nothing is written before close
     s = rec.stream("tick", TICK, 25)
@@ -776,7 +769,7 @@ def test_a_failed_cut_back_never_truncates_good_data(tmp_path: Path,
     # Two failures in a row: a partial write whose cut-back (ftruncate) fails too, then later
     # another partial write. The second cut-back must stop at the first's junk, not reach
     # back into chunks already written and fsynced.
-    real_append, real_truncate = recorder_mod._append_bytes, os.ftruncate
+    real_append, real_truncate = buffers_mod._append_bytes, os.ftruncate
     plan = {"writes": 0}
     fail_at = {3: "truncate_fails", 6: "truncate_ok"}
     truncate = {"fail": False}
@@ -797,8 +790,8 @@ def test_a_failed_cut_back_never_truncates_good_data(tmp_path: Path,
             raise OSError(5, "Input/output error")
         real_truncate(fd, length)
 
-    monkeypatch.setattr(recorder_mod, "_append_bytes", append)
-    monkeypatch.setattr(recorder_mod.os, "ftruncate", ftruncate)
+    monkeypatch.setattr(buffers_mod, "_append_bytes", append)
+    monkeypatch.setattr(buffers_mod.os, "ftruncate", ftruncate)
     d = tmp_path / "rec"
     with Recorder(d, {}, flush_s=0.01) as rec:
         s = rec.stream("tick", TICK, 25)
@@ -840,7 +833,7 @@ def test_close_is_idempotent_and_late_appends_are_counted(tmp_path: Path) -> Non
 CHILD = r"""
 import sys, time
 import numpy as np
-from daemon.recording.recorder import Recorder
+from daemon.recording.writer import Recorder
 
 directory, mode = sys.argv[1], sys.argv[2]
 rec = Recorder(directory, {"test": mode}, flush_s=0.5)

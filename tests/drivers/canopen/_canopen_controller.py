@@ -18,7 +18,8 @@ import can
 import numpy as np
 
 from drivers.base import DeviceError
-from drivers.canopen.driver import CanArm, CanJoint
+from drivers.canopen.driver import CanArm
+from drivers.canopen.joint import CanJoint
 
 
 async def run(args: argparse.Namespace) -> None:

@@ -33,8 +33,10 @@ import pytest
 from daemon.config import ArmConfig, DaemonConfig
 from drivers.base import DeviceError
 from drivers.canopen.cia402 import DriveState
-from drivers.canopen.driver import CanArm, CanJoint
-from drivers.sim.canopen.drives import CanDriveSimulator, DriveSpec, Quirks, SimEvent
+from drivers.canopen.driver import CanArm
+from drivers.canopen.joint import CanJoint
+from drivers.sim.canopen.simulator import CanDriveSimulator, SimEvent
+from drivers.sim.canopen.spec import DriveSpec, Quirks
 
 ROOT = Path(__file__).resolve().parents[3]
 HELPER = Path(__file__).with_name("_canopen_controller.py")

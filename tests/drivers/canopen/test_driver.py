@@ -15,9 +15,11 @@ import pytest
 from drivers.base import ArmDriver, DeviceError
 from drivers.canopen import cia402, protocol
 from drivers.canopen.cia402 import DriveState
-from drivers.canopen.driver import CanArm, CanJoint
+from drivers.canopen.driver import CanArm
+from drivers.canopen.joint import CanJoint
 from drivers.canopen.protocol import NmtState
-from drivers.sim.canopen.drives import LOSS_OBJECT_ACCESS, CanDriveSimulator, DriveSpec, Quirks
+from drivers.sim.canopen.simulator import CanDriveSimulator
+from drivers.sim.canopen.spec import LOSS_OBJECT_ACCESS, DriveSpec, Quirks
 
 _channels = itertools.count()
 

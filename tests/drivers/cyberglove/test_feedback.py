@@ -17,8 +17,10 @@ import numpy as np
 import pytest
 
 from drivers.base import DeviceError
-from drivers.cyberglove import protocol as P
-from drivers.cyberglove.driver import BUZZ_PATTERNS, PAUSE_SHARE, CyberGlove, CyberGloveRecord
+from drivers.cyberglove.commands import Actuate, ActuateAll
+from drivers.cyberglove.driver import CyberGlove, CyberGloveRecord
+from drivers.cyberglove.feedback import BUZZ_PATTERNS, PAUSE_SHARE
+from drivers.cyberglove.protocol import TIMESTAMP_HZ
 from drivers.sim.cyberglove.glove import GloveSimulator
 
 STALE = 0.25  # safety.target_stale_s, its default
@@ -52,7 +54,7 @@ def tick_gaps_s(recs: list[CyberGloveRecord]) -> np.ndarray:
     """Glove time between consecutive records (their sample timestamps)."""
     ticks = np.array([r.ticks for r in recs], dtype=np.int64)
     assert np.all(np.diff(ticks) % PERIOD_TICKS == 0)  # on the glove's sample grid
-    return np.diff(ticks) / P.TIMESTAMP_HZ
+    return np.diff(ticks) / TIMESTAMP_HZ
 
 
 def played(sim: GloveSimulator, since: int = 0) -> list[tuple[int, ...]]:
@@ -66,7 +68,7 @@ def played(sim: GloveSimulator, since: int = 0) -> list[tuple[int, ...]]:
 
 
 def touch_commands(sim: GloveSimulator) -> list[Any]:
-    return [c for c in sim.commands if isinstance(c, P.Actuate | P.ActuateAll)]
+    return [c for c in sim.commands if isinstance(c, Actuate | ActuateAll)]
 
 
 def pattern(name: str) -> list[tuple[int, ...]]:
@@ -106,7 +108,7 @@ async def test_buzz_on_a_glove_that_ignores_commands_while_streaming(
     assert glove.stats.lost == glove.stats.gaps == glove.stats.garbage_bytes == 0
     assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
     assert glove.feedback == "pause" and glove.info["feedback"] == "pause"
-    assert P.ActuateAll(OFF) in sim.ignored  # the streaming probe went unanswered
+    assert ActuateAll(OFF) in sim.ignored  # the streaming probe went unanswered
 
 
 async def test_a_pause_never_makes_the_reader_see_a_stale_glove(tmp_path: Path) -> None:

@@ -14,6 +14,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from drivers.dynamixel import protocol2 as p2
+from drivers.dynamixel import protocol2_wire
 from drivers.dynamixel.errors import (
     BadChecksum,
     DynamixelDecodeError,
@@ -257,7 +258,7 @@ def bitwise_crc(data: bytes) -> int:
 
 def test_crc_check_value_and_table() -> None:
     assert p2.crc16(b"123456789") == 0xFEE8  # §3.4 check value
-    assert p2._CRC_TABLE[1] == 0x8005  # §3.4 "table entry 1 is 0x8005"
+    assert protocol2_wire._CRC_TABLE[1] == 0x8005  # §3.4 "table entry 1 is 0x8005"
     assert p2.crc16(b"6789", p2.crc16(b"12345")) == 0xFEE8
 
 

@@ -16,7 +16,14 @@ import pytest
 
 from daemon.config import Config
 from daemon.devices.simulated import person_for
-from drivers.base import ArmDriver, DeviceError, DeviceFault, EmgDriver, GloveDriver
+from drivers.base import (
+    ArmDriver,
+    DeviceError,
+    DeviceFault,
+    DeviceProtocolError,
+    EmgDriver,
+    GloveDriver,
+)
 from drivers.sim.fakes import (
     GLOVE_RAW_GAIN,
     GLOVE_RAW_OFFSET,
@@ -179,10 +186,10 @@ async def test_arm_injected_failures_raise_and_recover() -> None:
     assert ft.t >= t0 + 0.1  # each timeout took its time
     assert len(arm.commands) == 0  # failed commands were not applied
     await arm.read()
-    arm.fail_next(1, kind="checksum")
-    with pytest.raises(DeviceError) as e:
+    arm.fail_next(1, kind="protocol")  # a checksum error
+    with pytest.raises(DeviceProtocolError) as e:
         await arm.read()
-    assert e.value.kind == "checksum"
+    assert e.value.kind == "protocol"
 
 
 async def test_arm_vanish_and_restore() -> None:
@@ -527,10 +534,10 @@ async def test_glove_22_sensors_fast_mode_and_injection(person: VirtualPerson) -
     assert recs[-1].angles.shape == (22,)
     np.testing.assert_array_equal(recs[500].angles, person.glove(5.0, 22))
     assert GLOVE_22.index("wrist_pitch") == 20
-    glove.fail_next(1, kind="garbled")
-    with pytest.raises(DeviceError) as e:
+    glove.fail_next(1, kind="protocol")  # a garbled record
+    with pytest.raises(DeviceProtocolError) as e:
         await glove.read()
-    assert e.value.kind == "garbled"
+    assert e.value.kind == "protocol"
     glove.stall(0.5)  # from the last record (9.99 s): the next one is 0.5 s later
     assert (await glove.read()).t == pytest.approx(10.49)
     glove.vanish()

@@ -50,15 +50,18 @@ def _everything(p: VirtualPerson, t: np.ndarray) -> list[np.ndarray]:
 
 
 def test_no_imports_of_daemon_or_policy() -> None:
-    tree = ast.parse(Path(person_mod.__file__).read_text())
-    for node in ast.walk(tree):
-        names = []
-        if isinstance(node, ast.Import):
-            names = [a.name for a in node.names]
-        elif isinstance(node, ast.ImportFrom):
-            names = [node.module or ""]
-        for n in names:
-            assert n.split(".")[0] not in {"daemon", "policy"}, n
+    modules = sorted(Path(person_mod.__file__).parent.glob("*.py"))
+    assert len(modules) > 1  # the package's modules, not only its __init__
+    for module in modules:
+        tree = ast.parse(module.read_text())
+        for node in ast.walk(tree):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                names = [node.module or ""]
+            for n in names:
+                assert n.split(".")[0] not in {"daemon", "policy"}, (module.name, n)
 
 
 def test_same_values_in_any_order_and_chunking() -> None:
@@ -137,7 +140,7 @@ def test_curl_schedule(person: VirtualPerson, ticks: np.ndarray) -> None:
     assert c.flexion.min() == 0.0 and 0.8 <= c.flexion.max() <= 1.0
     assert np.all((c.phase >= 0) & (c.phase < 1))
     assert np.all(c.cycle[ticks < person.params.lead_in_s] == -1)
-    starts = person._schedule_to(240.0).start
+    starts = person.schedule.covering(240.0).start
     durations = np.diff(starts[starts < 240.0])
     assert durations.min() >= 3.0 - 1e-9
     assert durations.max() > 6.0  # some cycles carry a pause

@@ -1,5 +1,5 @@
-"""Trigno SDK client: the sans-I/O codec (framing, routing, reassembly, sample clock) and the
-transport's behaviour against a scripted base station (replies, refusals, timeouts, EOF)."""
+"""Trigno SDK client: the transport's behaviour against a scripted base station (replies,
+refusals, timeouts, EOF), the command channel and the driver."""
 
 from __future__ import annotations
 
@@ -7,173 +7,16 @@ import asyncio
 import contextlib
 import logging
 import math
-import struct
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 from drivers.base import DeviceError, EmgDriver
-from drivers.trigno.driver import (
-    BANNER_PREFIX,
-    IMU_9DOF,
-    ImuLayout,
-    MessageDecoder,
-    PacketDecoder,
-    ReplyRouter,
-    SampleAssembler,
-    SampleClock,
-    TrignoCommandChannel,
-    TrignoCommandError,
-    TrignoEmg,
-    encode_command,
-    encode_reply,
-    imu_layout_from_units,
-    is_rejection,
-    is_unsolicited,
-    parse_banner,
-)
+from drivers.trigno.channel import TrignoCommandChannel
+from drivers.trigno.driver import TrignoEmg
+from drivers.trigno.protocol import BANNER_PREFIX, PacketDecoder, TrignoCommandError, encode_reply
 
 BANNER = b"Delsys Trigno System Digital Protocol Version 3.6.0\r\n\r\n"
-
-
-# -- command framing --------------------------------------------------------------------------
-
-
-def test_command_packets_are_byte_exact() -> None:
-    assert encode_command("START") == b"START\r\n\r\n"
-    assert encode_command("SENSOR 1 PAIRED?") == b"SENSOR 1 PAIRED?\r\n\r\n"
-    assert encode_command("TRIGGER START OFF", "TRIGGER STOP OFF", "UPSAMPLE OFF") == \
-        b"TRIGGER START OFF\r\nTRIGGER STOP OFF\r\nUPSAMPLE OFF\r\n\r\n"
-    assert encode_reply("OK") == b"OK\r\n\r\n"
-    assert encode_reply("\xb0/s") == b"\xb0/s\r\n\r\n"
-    for bad in ("", "A\r\nB", "A\nB", "UNITS \xb0"):
-        with pytest.raises(ValueError):
-            encode_command(bad)
-
-
-def test_banner_and_replies_split_anywhere() -> None:
-    stream = BANNER + b"YES\r\n\r\n" + b"\xb0/s\r\n\r\n" + b"Firmware: 1.2\n\r\n\r\n" \
-        + b"BID: 77\r\n\n\r\n" + b"\r\n\r\n" + b"OK\r\n\r\n"
-    want = [f"{BANNER_PREFIX} 3.6.0", "YES", "°/s", "Firmware: 1.2", "BID: 77", "OK"]
-    assert MessageDecoder().feed(stream) == want
-    dec = MessageDecoder()
-    got = [m for i in range(len(stream)) for m in dec.feed(stream[i:i + 1])]
-    assert got == want
-
-
-def test_message_decoder_refuses_endless_garbage() -> None:
-    dec = MessageDecoder(max_bytes=100)
-    with pytest.raises(ValueError, match="no message end"):
-        dec.feed(b"x" * 101)
-
-
-@given(st.binary(max_size=300))
-def test_decoders_never_crash_on_garbage(data: bytes) -> None:
-    MessageDecoder().feed(data)
-    PacketDecoder().feed(data)
-
-
-def test_server_side_packets() -> None:
-    dec = PacketDecoder()
-    assert dec.feed(b"START\r\n") == []
-    assert dec.feed(b"\r\n") == [["START"]]
-    assert dec.feed(b"\r\n\r\nA\r\nB\r\n\r\nC\n\n") == [["A", "B"], ["C"]]
-
-
-def test_banner_and_reply_classification() -> None:
-    assert parse_banner(f"{BANNER_PREFIX} 3.6.0") == "3.6.0"
-    assert parse_banner("Hello") is None
-    assert is_rejection("INVALID COMMAND") and is_rejection("CANNOT COMPLETE")
-    assert not is_rejection("OK")
-    assert is_unsolicited("SENSOR 3 PAIRING COMPLETE")
-    assert not is_unsolicited("CANNOT COMPLETE") and not is_unsolicited("YES")
-
-
-def test_router_skips_unsolicited_messages() -> None:
-    r = ReplyRouter()
-    assert r.receive("banner") is None  # nothing outstanding
-    a, b = r.expect("SENSOR 3 PAIR"), r.expect("SENSOR 1 PAIRED?")
-    assert r.receive("SENSOR 3 PAIRING INITIATED") == a
-    assert r.receive("SENSOR 3 PAIRING COMPLETE") is None  # not the PAIRED? reply
-    assert r.outstanding == ("SENSOR 1 PAIRED?",)
-    assert r.receive("CANNOT COMPLETE") == b  # a refusal is a reply
-    assert r.receive("YES") is None
-
-
-# -- sample reassembly ------------------------------------------------------------------------
-
-
-@settings(max_examples=60)
-@given(st.integers(1, 40), st.sampled_from([16, 144, 48]), st.sampled_from(["<", ">"]),
-       st.data())
-def test_whole_samples_from_any_split(n: int, width: int, order: str, data) -> None:
-    """However TCP cuts the stream, the samples come out whole and unshifted."""
-    values = np.arange(n * width, dtype=np.float32).reshape(n, width) * np.float32(0.5) - 7
-    raw = values.astype(order + "f4").tobytes()
-    cuts = sorted(data.draw(st.lists(st.integers(0, len(raw)), max_size=12)))
-    asm = SampleAssembler(width, order)
-    out = [asm.feed(raw[a:b]) for a, b in zip([0, *cuts], [*cuts, len(raw)], strict=True)]
-    got = np.concatenate(out)
-    assert got.dtype == np.float32 and got.dtype.isnative
-    np.testing.assert_array_equal(got, values)
-    assert asm.pending == 0
-
-
-def test_partial_sample_is_held_back() -> None:
-    asm = SampleAssembler(16)
-    one = struct.pack("<16f", *range(16))
-    assert asm.feed(one[:37]).shape == (0, 16)
-    assert asm.pending == 37
-    np.testing.assert_array_equal(asm.feed(one[37:] + one[:5])[0], np.arange(16))
-    assert asm.pending == 5
-
-
-# -- sample clock -----------------------------------------------------------------------------
-
-
-def test_sample_clock_follows_the_least_delayed_chunk_and_never_stamps_the_future() -> None:
-    rate, spf = 2000.0, 27
-    rng = np.random.default_rng(0)
-    clk = SampleClock(rate)
-    t0 = 100.0
-    for k in range(1, 2000):
-        count = k * spf
-        true_last = t0 + (count - 1) / rate
-        arrival = true_last + 0.0005 + rng.exponential(0.002)  # latency >= 0.5 ms
-        t = clk.stamp(count, arrival)
-        assert t <= arrival
-        if k > 100:
-            assert 0.0 <= t - true_last <= 0.0012
-    assert clk.time_of(0) == pytest.approx(t0 + 0.0005, abs=0.0007)
-
-
-def test_sample_clock_tracks_a_fast_base_clock() -> None:
-    """A base whose crystal runs 50 ppm fast: samples arrive earlier than the nominal rate
-    says, the anchor creeps up (leak 100 ppm) and the stamps stay close."""
-    rate, spf = 2000.0, 27
-    clk = SampleClock(rate, clock_leak=1e-4)
-    worst = 0.0
-    for k in range(1, 20000):  # ~4.5 min
-        count = k * spf
-        true_last = 5.0 + (count - 1) / (rate * (1 + 50e-6))
-        arrival = true_last + 0.001
-        worst = max(worst, abs(clk.stamp(count, arrival) - true_last))
-    assert worst < 0.002
-
-
-# -- IMU layouts ------------------------------------------------------------------------------
-
-
-def test_imu_layout_from_units() -> None:
-    im = ["g", "g", "g", "\xb0/s", "\xb0/s", "\xb0/s", "uT", "uT", "uT"]
-    assert imu_layout_from_units(im) == IMU_9DOF
-    assert imu_layout_from_units(["Q"] * 4) == ImuLayout(quaternion=0)
-    assert imu_layout_from_units(["?/s"] * 3) == ImuLayout(gyro=0)
-    assert imu_layout_from_units(["g", "g", "g", "deg/s", "deg/s", "deg/s"]) == \
-        ImuLayout(acc=0, gyro=3)
-    assert imu_layout_from_units(["V"]).kind == "none"
 
 
 # -- transport against a scripted base --------------------------------------------------------
@@ -432,3 +275,4 @@ async def test_read_before_connect_and_close_are_safe() -> None:
 
 def test_angles_helper_sanity() -> None:
     assert math.isclose(26 / 0.0135, 1925.925925925926)
+

@@ -16,8 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.cyberglove import protocol as P
 from drivers.cyberglove.calibration import default_calibration
+from drivers.cyberglove.commands import ActuateAll, Query
+from drivers.cyberglove.replies import Garbage, GloveClient, Record, RecordLayout, Reply
 from drivers.sim.cyberglove.glove import GloveSimulator
 from drivers.sim.fakes import FakeGlove
 from drivers.sim.person import VirtualPerson
@@ -127,10 +128,10 @@ def test_poll_records(sim: GloveSimulator, port: Port) -> None:
     port.ask(b"U\x01", 2)
     port.ask(b"D\x01", 2)
     rec = port.ask(b"G", 26)  # + 5 timestamp bytes + status
-    (ev,) = P.GloveClient(P.RecordLayout(18, True, True)).receive(rec)
-    assert isinstance(ev, P.Record) and ev.kind == "G" and ev.status == 1
+    (ev,) = GloveClient(RecordLayout(18, True, True)).receive(rec)
+    assert isinstance(ev, Record) and ev.kind == "G" and ev.status == 1
     sim.hold_pose(np.full(18, 0.25))
-    (ev,) = P.GloveClient(P.RecordLayout(18, True, True)).receive(port.ask(b"G", 26))
+    (ev,) = GloveClient(RecordLayout(18, True, True)).receive(port.ask(b"G", 26))
     cal = default_calibration(18)
     np.testing.assert_allclose(cal.apply(np.frombuffer(ev.values, np.uint8)), 0.25,
                                atol=cal.accuracy() + 1e-12)
@@ -144,8 +145,8 @@ def test_stream_starts_and_stops(sim: GloveSimulator, port: Port, stop: bytes) -
     port.write(stop)
     rest = port.drain()
     assert not sim.streaming
-    events = P.GloveClient(P.RecordLayout(18)).receive(first + rest)
-    assert all(isinstance(e, P.Record) and e.kind == "S" for e in events)
+    events = GloveClient(RecordLayout(18)).receive(first + rest)
+    assert all(isinstance(e, Record) and e.kind == "S" for e in events)
     assert port.drain(0.15) == b""  # nothing after the stop
     assert port.ask(b"?G", 4) == b"?G\x03\x00"  # and it answers again
 
@@ -162,8 +163,8 @@ def test_stream_follows_the_person_on_a_shared_timeline(tmp_path: Path) -> None:
             p.write(b"\x03")
         finally:
             p.close()
-    recs = [e for e in P.GloveClient(P.RecordLayout(18, timestamp=True)).receive(data)
-            if isinstance(e, P.Record)]
+    recs = [e for e in GloveClient(RecordLayout(18, timestamp=True)).receive(data)
+            if isinstance(e, Record)]
     j = np.array([r.timestamp for r in recs]) // 1152
     assert len(recs) >= 29 and np.all(np.diff(j) == 1)
     assert j[0] >= 500  # the grid is the person's: record j is sampled at j · 10 ms
@@ -306,21 +307,21 @@ def test_commands_while_streaming(tmp_path: Path, mid_stream: str) -> None:
             assert p.ask(b"?G", 4) == b"?G\x03\x00"  # and the glove answers again
         finally:
             p.close()
-    c = P.GloveClient(P.RecordLayout(18))
-    c.send(P.ActuateAll((0, 0, 0, 0, 0, 90)))  # expect their answers, as a client would
-    c.send(P.Query("G"))
+    c = GloveClient(RecordLayout(18))
+    c.send(ActuateAll((0, 0, 0, 0, 0, 90)))  # expect their answers, as a client would
+    c.send(Query("G"))
     events = c.receive(got)
-    replies = [e for e in events if isinstance(e, P.Reply)]
-    records = [e for e in events if isinstance(e, P.Record)]
-    assert records and not [e for e in events if isinstance(e, P.Garbage)]
+    replies = [e for e in events if isinstance(e, Reply)]
+    records = [e for e in events if isinstance(e, Record)]
+    assert records and not [e for e in events if isinstance(e, Garbage)]
     played = [a for _, a in sim.actuator_log]
     if mid_stream == "answer":  # carried out, answered between whole records
-        assert replies == [P.Reply("A"), P.Reply("?G", b"\x03")]
+        assert replies == [Reply("A"), Reply("?G", b"\x03")]
         assert played == [(0, 0, 0, 0, 0, 90)] and not sim.ignored
     elif mid_stream == "ignore":  # dropped: nothing moves, nothing answers
         assert not replies and b"?G" not in got
-        assert played == [] and list(sim.ignored) == [P.ActuateAll((0, 0, 0, 0, 0, 90)),
-                                                      P.Query("G")]
+        assert played == [] and list(sim.ignored) == [ActuateAll((0, 0, 0, 0, 0, 90)),
+                                                    Query("G")]
     else:  # carried out, not answered
         assert b"A\x00" not in got and b"?G" not in got
         assert played == [(0, 0, 0, 0, 0, 90)] and not sim.ignored
@@ -346,8 +347,8 @@ def test_what_a_stop_answers(tmp_path: Path, stop: bytes, stop_reply: str,
     assert idle == want
     # streaming: whole records up to the stop, then the answer, then nothing
     assert after.endswith(want) if want else after[-1:] in (b"", b"\x00")
-    events = P.GloveClient(P.RecordLayout(18)).receive(after[:len(after) - len(want)])
-    assert all(isinstance(e, P.Record) for e in events)
+    events = GloveClient(RecordLayout(18)).receive(after[:len(after) - len(want)])
+    assert all(isinstance(e, Record) for e in events)
 
 
 def test_records_after_a_stop_and_a_glove_settling(tmp_path: Path) -> None:
@@ -366,8 +367,8 @@ def test_records_after_a_stop_and_a_glove_settling(tmp_path: Path) -> None:
             assert p.read(4) == b"?G\x03\x00"
         finally:
             p.close()
-    assert [e.kind for e in P.GloveClient(P.RecordLayout(18)).receive(lag)] == ["S", "S"]
-    assert list(sim.ignored) == [P.Query("G")]
+    assert [e.kind for e in GloveClient(RecordLayout(18)).receive(lag)] == ["S", "S"]
+    assert list(sim.ignored) == [Query("G")]
 
 
 def test_commands_right_after_a_stop_are_dropped_while_settling(tmp_path: Path) -> None:
@@ -382,7 +383,7 @@ def test_commands_right_after_a_stop_are_dropped_while_settling(tmp_path: Path) 
             assert p.ask(b"?S", 4) == b"?S\x12\x00"
         finally:
             p.close()
-    assert list(sim.ignored) == [P.Query("S")]
+    assert list(sim.ignored) == [Query("S")]
 
 
 @pytest.mark.parametrize("touch_reply, answer", [

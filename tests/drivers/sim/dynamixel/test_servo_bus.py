@@ -24,7 +24,8 @@ from drivers.dynamixel import protocol1 as p1
 from drivers.dynamixel import protocol2 as p2
 from drivers.dynamixel.bus import DynamixelBus
 from drivers.dynamixel.errors import Protocol1Error, Protocol2ErrorCode
-from drivers.sim.dynamixel.servo_bus import BENTO_ANGLE_LIMITS, ServoBusSimulator
+from drivers.sim.dynamixel.control_table import BENTO_ANGLE_LIMITS
+from drivers.sim.dynamixel.servo_bus import ServoBusSimulator
 
 ROOT = Path(__file__).resolve().parents[4]
 CODECS = {1: p1, 2: p2}

@@ -19,8 +19,10 @@ import pytest
 
 from drivers.base import DeviceError
 from drivers.sim.person import VirtualPerson
-from drivers.sim.trigno.server import TrignoSimulator, forearm_imu
-from drivers.trigno.driver import TrignoCommandChannel, TrignoEmg
+from drivers.sim.trigno.frames import forearm_imu
+from drivers.sim.trigno.server import TrignoSimulator
+from drivers.trigno.channel import TrignoCommandChannel
+from drivers.trigno.driver import TrignoEmg
 from policy.roll import estimator_for, wrap_angle
 
 ROOT = Path(__file__).resolve().parents[4]
@@ -327,7 +329,7 @@ async def test_legacy_port_set_big_endian_and_1926_hz() -> None:
 
 
 async def test_probe_reports_the_base() -> None:
-    from drivers.trigno.driver import probe
+    from drivers.trigno.probe import probe
 
     async with TrignoSimulator(seed=2, time_scale=4.0) as sim:
         r = await probe("127.0.0.1", sim.ports["command"], sim.ports["emg"], sim.ports["aux"],
@@ -422,8 +424,10 @@ def _imports(path: Path) -> set[str]:
 
 def test_layering() -> None:
     """drivers never import daemon or policy; policy never drivers, daemon or asyncio."""
-    for f in ("drivers/trigno/driver.py", "drivers/sim/trigno/server.py"):
-        assert not _imports(ROOT / f) & {"daemon", "policy"}, f
+    files = sorted([*ROOT.glob("drivers/trigno/*.py"), *ROOT.glob("drivers/sim/trigno/*.py")])
+    assert len(files) > 2  # every module of the driver and of its simulator
+    for f in files:
+        assert not _imports(f) & {"daemon", "policy"}, f
     for f in ("policy/roll.py", "policy/emg_calibration.py"):
         assert not _imports(ROOT / f) & {"daemon", "drivers", "asyncio"}, f
 
@@ -522,8 +526,7 @@ async def test_used_slots_must_hold_paired_active_sensors_on_every_server(
     switches = {"paired_query": paired_query, "active_query": active_query,
                 "unpaired_active": unpaired_active, "inactive_replies": inactive_replies}
     neither = paired_query == active_query == "invalid"
-    bases = {"fine": {"extra_paired": (9,), "inactive": (9,)},
-             "unpaired": {"triceps": (3,)},
+    bases = {"fine": {"extra_paired": (9,), "inactive": (9,)}, "unpaired": {"triceps": (3,)},
              "inactive": {"inactive": (4,)}}
     outcome: dict[str, object] = {}
     for name, layout in bases.items():

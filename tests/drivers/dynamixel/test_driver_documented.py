@@ -1,6 +1,6 @@
 """The Bento Arm driver against what the ROBOTIS documents say, and against every behaviour
-the simulator offers where they are silent (see the rule table in
-drivers/sim/dynamixel/servo_bus.py).
+the simulator offers where they are silent (see the rule tables at the top of
+drivers/sim/dynamixel/servo.py and instructions.py).
 
 Also: a joint stops by itself when commands stop arriving (the bounded look-ahead goal).
 Assertions are on the simulator's registers, positions and received instructions.
@@ -16,16 +16,12 @@ import numpy as np
 import pytest
 
 from drivers.base import DeviceError
-from drivers.dynamixel.arm import (
-    BENTO_JOINTS,
-    P2_INDIRECT_RANGE,
-    RAD_PER_TICK,
-    BentoArm,
-    Units,
-    watchdog_units,
-)
 from drivers.dynamixel.bus import DynamixelBus, ReadRefused
+from drivers.dynamixel.dialect2 import P2_INDIRECT_RANGE
+from drivers.dynamixel.driver import BentoArm
+from drivers.dynamixel.joints import BENTO_JOINTS
 from drivers.dynamixel.protocol1 import unpack_value
+from drivers.dynamixel.units import RAD_PER_TICK, Units, watchdog_units
 from drivers.sim.dynamixel.servo_bus import ServoBusSimulator
 
 MARGIN = 0.1  # reply-timeout margin: the simulator shares the CPU with the test

@@ -14,9 +14,13 @@ import numpy as np
 import pytest
 
 from drivers.base import ArmDriver, ArmReading, DeviceError
-from drivers.dynamixel.arm import BENTO_JOINTS, RAD_PER_TICK, BentoArm, Joint, Units, probe
+from drivers.dynamixel.driver import BentoArm
+from drivers.dynamixel.joints import BENTO_JOINTS, Joint
+from drivers.dynamixel.probe import probe
 from drivers.dynamixel.protocol1 import unpack_value
-from drivers.sim.dynamixel.servo_bus import BENTO_ANGLE_LIMITS, ServoBusSimulator
+from drivers.dynamixel.units import RAD_PER_TICK, Units
+from drivers.sim.dynamixel.control_table import BENTO_ANGLE_LIMITS
+from drivers.sim.dynamixel.servo_bus import ServoBusSimulator
 
 MARGIN = 0.1  # reply-timeout margin: the simulator shares the CPU with the test
 N = 5

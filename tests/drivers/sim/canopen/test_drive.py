@@ -1,144 +1,21 @@
-"""The CiA 402 drive simulator, through a real python-can virtual bus as a client would."""
+"""A simulated CiA 402 drive (NMT, PDOs, the power state machine, motion, faults,
+heartbeats), through a real python-can virtual bus as a client would."""
 
 from __future__ import annotations
 
-import itertools
-import random
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 
-import can
 import pytest
+from canopen_sim_client import Client, Rig, boot_ups, is_emcy, send_heartbeats, wait_until
 
 from drivers.canopen import cia402 as c4
 from drivers.canopen import protocol as co
 from drivers.canopen.cia402 import DriveState
-from drivers.canopen.protocol import Frame, NmtCommand, NmtState
-from drivers.sim.canopen import drives as can_drives
-from drivers.sim.canopen.drives import CanDriveSimulator, DriveSpec
-
-_ids = itertools.count()
-TIMEOUT = 1.0
-
-
-def _channel() -> str:
-    return f"bento-test-can-{next(_ids)}-{time.monotonic_ns()}"
-
-
-def wait_until(cond: Callable[[], object], timeout: float = 2.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError("condition not met in time")
-        time.sleep(0.005)
-
-
-class Client:
-    """A minimal CANopen master on its own bus connection."""
-
-    def __init__(self, channel: str) -> None:
-        self.bus = can.Bus(interface="virtual", channel=channel)
-        self.backlog: list[Frame] = []  # frames passed over while waiting for a reply
-
-    def send(self, frame: Frame) -> None:
-        self.bus.send(can.Message(arbitration_id=frame.cob_id, data=frame.data,
-                                  is_extended_id=False))
-
-    def recv(self, timeout: float = TIMEOUT) -> Frame | None:
-        if self.backlog:
-            return self.backlog.pop(0)
-        return self._recv_bus(timeout)
-
-    def _recv_bus(self, timeout: float) -> Frame | None:
-        msg = self.bus.recv(timeout)
-        return None if msg is None else Frame(msg.arbitration_id, bytes(msg.data))
-
-    def drain(self, seconds: float = 0.0) -> list[Frame]:
-        out: list[Frame] = []
-        deadline = time.monotonic() + seconds
-        while (frame := self.recv(max(0.0, deadline - time.monotonic()))) is not None:
-            out.append(frame)
-        return out
-
-    def expect(self, pred: Callable[[Frame], bool], timeout: float = TIMEOUT) -> Frame:
-        deadline = time.monotonic() + timeout
-        while True:
-            frame = self.recv(max(0.0, deadline - time.monotonic()))
-            if frame is None:
-                raise AssertionError("expected frame did not arrive")
-            if pred(frame):
-                return frame
-
-    def sdo(self, request: Frame, timeout: float = TIMEOUT) -> co.SdoReply | co.SdoAbort | None:
-        self.send(request)
-        node = request.cob_id - co.SDO_RX
-        deadline = time.monotonic() + timeout
-        while (frame := self._recv_bus(max(0.0, deadline - time.monotonic()))) is not None:
-            if frame.cob_id == co.SDO_TX + node:
-                msg = co.parse(frame)
-                assert isinstance(msg, co.SdoReply | co.SdoAbort)
-                return msg
-            self.backlog.append(frame)
-        return None
-
-    def read(self, node: int, index: int, sub: int = 0, signed: bool = False) -> int:
-        reply = self.sdo(co.sdo_upload(node, index, sub))
-        assert isinstance(reply, co.SdoReply), reply
-        return co.int_from(reply.data, signed)
-
-    def write(self, node: int, index: int, sub: int, value: int, size: int) -> None:
-        reply = self.sdo(co.sdo_download(node, index, sub, value, size))
-        assert isinstance(reply, co.SdoReply) and reply.kind == "download_ack", (
-            hex(index), sub, reply)
-
-    def abort_code(self, request: Frame) -> int:
-        reply = self.sdo(request)
-        assert isinstance(reply, co.SdoAbort), reply
-        return reply.code
-
-    def configure(self, node: int) -> None:
-        for index, sub, value, size in c4.pdo_configuration(node):
-            self.write(node, index, sub, value, size)
-        self.write(node, c4.MODES_OF_OPERATION, 0, c4.PROFILE_VELOCITY_MODE, 1)
-
-    def enable(self, node: int) -> None:
-        for cw in (c4.Command.SHUTDOWN, c4.Command.SWITCH_ON, c4.Command.ENABLE_OPERATION):
-            self.write(node, c4.CONTROLWORD, 0, int(cw), 2)
-
-    def close(self) -> None:
-        self.bus.shutdown()
-
-
-Rig = tuple[CanDriveSimulator, Client]
-
-
-@pytest.fixture
-def make_rig() -> Iterator[Callable[..., Rig]]:
-    made: list[Rig] = []
-
-    def make(*specs: DriveSpec, **kwargs: object) -> Rig:
-        channel = _channel()
-        client = Client(channel)  # first, so it sees the boot-up messages
-        sim = CanDriveSimulator(specs or (DriveSpec(1),), channel=channel, **kwargs)
-        made.append((sim, client))
-        sim.start()
-        return sim, client
-
-    yield make
-    for sim, client in made:
-        sim.stop()
-        client.close()
-
-
-def boot_ups(frames: list[Frame]) -> list[int]:
-    return [f.cob_id - co.HEARTBEAT for f in frames
-            if co.HEARTBEAT < f.cob_id < 0x780 and f.data == b"\x00"]
-
-
-def is_emcy(node: int, code: int) -> Callable[[Frame], bool]:
-    return lambda f: f.cob_id == co.EMCY + node and f.data[:2] == code.to_bytes(2, "little")
-
+from drivers.canopen.protocol import NmtCommand, NmtState
+from drivers.sim.canopen.simulator import CanDriveSimulator
+from drivers.sim.canopen.spec import DriveSpec, Quirks
 
 # -- boot, NMT ------------------------------------------------------------------------------
 
@@ -151,24 +28,6 @@ def test_boot_up_messages_and_initial_state(make_rig: Callable[..., Rig]) -> Non
         assert sim.drive_state(node) is DriveState.SWITCH_ON_DISABLED
     assert sim.counters.heartbeats == 3
     assert client.read(5, c4.STATUSWORD) & 0x004F == 0x0040
-
-
-def test_start_stop_idempotent_and_context_manager() -> None:
-    channel = _channel()
-    client = Client(channel)
-    try:
-        with CanDriveSimulator([DriveSpec(3)], channel=channel) as sim:
-            sim.start()  # no second thread, no second boot-up
-            assert boot_ups(client.drain(0.05)) == [3]
-            assert sim.running
-        assert not sim.running
-        sim.stop()
-        sim.start()  # restarting powers the drives on again
-        assert boot_ups(client.drain(0.05)) == [3]
-        sim.stop()
-    finally:
-        client.close()
-
 
 def test_nmt_commands(make_rig: Callable[..., Rig]) -> None:
     sim, client = make_rig(DriveSpec(1), DriveSpec(2))
@@ -207,108 +66,7 @@ def test_sdo_only_in_pre_operational_and_operational(make_rig: Callable[..., Rig
     assert client.read(1, c4.DEVICE_TYPE) == 0x00020192
     assert client.sdo(co.sdo_upload(9, c4.DEVICE_TYPE, 0), timeout=0.1) is None  # no node 9
 
-
-# -- SDO --------------------------------------------------------------------------------------
-
-
-def test_sdo_read_write(make_rig: Callable[..., Rig]) -> None:
-    sim, client = make_rig(DriveSpec(4, position=-1234, min_position=-5000, max_position=6000))
-    assert client.read(4, c4.DEVICE_TYPE) == 0x00020192
-    assert client.read(4, c4.ERROR_REGISTER) == 0
-    assert client.read(4, 0x1018, 0) == 4
-    assert client.read(4, c4.POSITION_ACTUAL, signed=True) == -1234
-    assert client.read(4, c4.SOFTWARE_POSITION_LIMIT, 1, signed=True) == -5000
-    assert client.read(4, c4.SOFTWARE_POSITION_LIMIT, 2, signed=True) == 6000
-    client.write(4, c4.TARGET_VELOCITY, 0, -300, 4)
-    assert client.read(4, c4.TARGET_VELOCITY, signed=True) == -300
-    client.write(4, c4.PROFILE_DECELERATION, 0, 7777, 4)
-    assert sim.od_value(4, c4.PROFILE_DECELERATION, 0) == 7777
-    client.write(4, c4.MODES_OF_OPERATION, 0, 3, 1)
-    assert client.read(4, c4.MODES_DISPLAY) == 3
-    # Expedited without the size indicated is accepted (the low bytes count).
-    reply = client.sdo(Frame(0x604, bytes.fromhex("2217100064000000")))
-    assert isinstance(reply, co.SdoReply)
-    assert client.read(4, c4.PRODUCER_HEARTBEAT) == 100
-    with pytest.raises(KeyError):
-        sim.od_value(4, 0x2000, 0)
-    assert sim.counters.sdo_requests >= 12
-
-
-@pytest.mark.parametrize(("request_frame", "code"), [
-    (co.sdo_upload(1, 0x2000, 0), 0x06020000),  # no such object
-    (co.sdo_upload(1, c4.CONTROLWORD, 5), 0x06090011),  # no such subindex
-    (co.sdo_download(1, c4.STATUSWORD, 0, 0, 2), 0x06010002),  # read-only
-    (co.sdo_download(1, c4.DEVICE_TYPE, 0, 0, 4), 0x06010002),
-    (co.sdo_download(1, c4.CONTROLWORD, 0, 6, 4), 0x06070010),  # 4 bytes to a u16
-    (co.sdo_download(1, c4.TARGET_VELOCITY, 0, 6, 2), 0x06070010),
-    (co.sdo_download(1, c4.MODES_OF_OPERATION, 0, 1, 1), 0x06090030),  # profile position
-    (co.sdo_download(1, c4.MODES_OF_OPERATION, 0, -1, 1), 0x06090030),
-    (co.sdo_download(1, c4.PROFILE_ACCELERATION, 0, 0, 4), 0x06090032),
-    (co.sdo_download(1, 0x607F, 0, 10**9, 4), 0x06090031),  # above the drive's cap
-    (co.sdo_download(1, c4.SOFTWARE_POSITION_LIMIT, 1, 2 * 10**6, 4), 0x06090036),
-    (co.sdo_download(1, c4.CONSUMER_HEARTBEAT, 1, 0x01050064, 4), 0x06090030),  # reserved
-    (co.sdo_upload(1, 0x1003, 1), 0x08000024),  # empty error history
-    (co.sdo_download(1, 0x1003, 0, 2, 1), 0x06090030),
-    # Mapping changes while the PDO is valid (TPDO1 and RPDO1 are at boot).
-    (co.sdo_download(1, c4.TPDO_MAP, 0, 0, 1), 0x08000022),
-    (co.sdo_download(1, c4.RPDO_MAP, 1, 0x60FF0020, 4), 0x08000022),
-    # A valid PDO's identifier cannot change; 29-bit identifiers are refused.
-    (co.sdo_download(1, c4.TPDO_COMM, 1, 0x190, 4), 0x06090030),
-    (co.sdo_download(1, c4.TPDO_COMM + 1, 1, 0xA0000281, 4), 0x06090030),
-    (co.sdo_download(1, c4.TPDO_COMM, 2, 250, 1), 0x06090030),  # reserved type
-    (Frame(0x601, bytes.fromhex("2140600002000000")), 0x05040001),  # segmented download
-    (Frame(0x601, bytes.fromhex("E040600000000000")), 0x05040001),  # reserved specifier
-])
-def test_sdo_aborts(make_rig: Callable[..., Rig], request_frame: Frame, code: int) -> None:
-    sim, client = make_rig()
-    assert client.abort_code(request_frame) == code
-    assert sim.counters.sdo_aborts == 1
-
-
-def test_pdo_mapping_aborts(make_rig: Callable[..., Rig]) -> None:
-    _, client = make_rig()
-    tpdo2, tmap2 = c4.TPDO_COMM + 1, c4.TPDO_MAP + 1  # disabled at boot, 2 entries mapped
-    # Entries can only change while the count is 0.
-    assert client.abort_code(co.sdo_download(1, tmap2, 1, 0x60640020, 4)) == 0x06010000
-    client.write(1, tmap2, 0, 0, 1)
-    for entry, code in ((0x10000020, 0x06040041),  # device type: not mappable
-                        (0x60640010, 0x06040041),  # wrong bit length
-                        (0x20000008, 0x06040041)):  # no such object
-        assert client.abort_code(co.sdo_download(1, tmap2, 1, entry, 4)) == code
-    for sub in (1, 2, 3):
-        client.write(1, tmap2, sub, 0x60640020, 4)
-    assert client.abort_code(co.sdo_download(1, tmap2, 0, 3, 1)) == 0x06040042  # 96 bits
-    assert client.abort_code(co.sdo_download(1, tmap2, 0, 9, 1)) == 0x06090031
-    client.write(1, tmap2, 0, 2, 1)
-    client.write(1, tpdo2, 1, 0x282, 4)  # (re)enable on another identifier
-    assert client.read(1, tpdo2, 1) == 0x282
-    # A read-only object cannot be mapped into an RPDO.
-    rmap2 = c4.RPDO_MAP + 1
-    client.write(1, rmap2, 0, 0, 1)
-    assert client.abort_code(co.sdo_download(1, rmap2, 1, 0x60410010, 4)) == 0x06040041
-    # Consumer heartbeat: one entry per producer.
-    client.write(1, c4.CONSUMER_HEARTBEAT, 1, (0x7F << 16) | 500, 4)
-    assert client.abort_code(co.sdo_download(1, c4.CONSUMER_HEARTBEAT, 2,
-                                             (0x7F << 16) | 300, 4)) == 0x06040043
-
-
 # -- PDOs -------------------------------------------------------------------------------------
-
-
-def test_boot_defaults_are_not_the_controller_layout(make_rig: Callable[..., Rig]) -> None:
-    sim, client = make_rig()
-    assert client.read(1, c4.TPDO_MAP, 0) == 1
-    assert client.read(1, c4.TPDO_MAP, 1) == 0x60410010
-    client.send(co.nmt(NmtCommand.START, 1))
-    # TPDO1 is event-driven at boot: sent once on entering OPERATIONAL, statusword only.
-    frame = client.expect(lambda f: f.cob_id == 0x181)
-    assert len(frame.data) == 2
-    assert c4.decode_state(co.int_from(frame.data, False)) is DriveState.SWITCH_ON_DISABLED
-    client.drain(0.02)
-    client.send(co.sync())
-    assert [f for f in client.drain(0.1) if 0x180 < f.cob_id < 0x500] == []
-    assert sim.counters.syncs == 1
-
 
 def test_pdo_configuration_then_sync(make_rig: Callable[..., Rig]) -> None:
     sim, client = make_rig(DriveSpec(3, position=4321))
@@ -381,7 +139,6 @@ def test_synchronous_rpdo_waits_for_sync(make_rig: Callable[..., Rig]) -> None:
     client.send(co.sync())
     wait_until(lambda: sim.od_value(1, c4.TARGET_VELOCITY, 0) == 42)
     assert sim.drive_state(1) is DriveState.READY_TO_SWITCH_ON
-
 
 # -- motion -----------------------------------------------------------------------------------
 
@@ -473,7 +230,7 @@ def test_leaving_nmt_operational_while_running(make_rig: Callable[..., Rig], lea
     """CiA 301 only says that PDOs stop; whether the drive then stops too is the vendor's
     (Quirks.leaving_operational), with 0x6007 left at its default "no action"."""
     sim, client = make_rig(DriveSpec(1, acceleration=500_000),
-                           quirks=can_drives.Quirks(leaving_operational=leaving))
+                           quirks=Quirks(leaving_operational=leaving))
     client.configure(1)
     client.enable(1)
     client.send(co.nmt(NmtCommand.START, 1))
@@ -552,7 +309,6 @@ def test_persistent_fault_needs_the_cause_cleared(make_rig: Callable[..., Rig]) 
         with pytest.raises(ValueError):
             sim.inject_fault(1, reset)
 
-
 # -- heartbeats -------------------------------------------------------------------------------
 
 
@@ -577,13 +333,6 @@ def test_heartbeat_producer(make_rig: Callable[..., Rig]) -> None:
     client.drain(0.02)
     assert not [f for f in client.drain(0.15) if f.cob_id == 0x701]
 
-
-def _beating(client: Client, node: int, stop: threading.Event, period: float = 0.02) -> None:
-    while not stop.is_set():
-        client.send(co.heartbeat(node, NmtState.OPERATIONAL))
-        stop.wait(period)
-
-
 def _running_then_controller_dies(sim: CanDriveSimulator, client: Client, node: int = 1,
                                   velocity: int = 3000, consumer_ms: int = 100,
                                   writes: tuple[tuple[int, int, int, int], ...] = ()) -> None:
@@ -596,7 +345,7 @@ def _running_then_controller_dies(sim: CanDriveSimulator, client: Client, node: 
     client.enable(node)
     client.write(node, c4.TARGET_VELOCITY, 0, velocity, 4)
     stop = threading.Event()
-    beater = threading.Thread(target=_beating, args=(client, 0x7F, stop))
+    beater = threading.Thread(target=send_heartbeats, args=(client, 0x7F, stop))
     beater.start()
     try:
         wait_until(lambda: sim.velocity(node) == velocity)
@@ -675,7 +424,7 @@ _SOD, _QSA, _FAULT, _ENABLED = (DriveState.SWITCH_ON_DISABLED, DriveState.QUICK_
 def test_heartbeat_event_reactions(make_rig: Callable[..., Rig], behaviour: int, abort: int,
                                    quirks: dict[str, object], nmt: NmtState,
                                    state: DriveState) -> None:
-    q = can_drives.Quirks(abort_connection_values=(-1, 0, 1, 2, 3), **quirks)  # type: ignore[arg-type]
+    q = Quirks(abort_connection_values=(-1, 0, 1, 2, 3), **quirks)  # type: ignore[arg-type]
     sim, client = make_rig(DriveSpec(1, acceleration=200_000), quirks=q)
     _running_then_controller_dies(sim, client, writes=(
         (c4.ERROR_BEHAVIOUR, 1, behaviour, 1), (c4.ABORT_CONNECTION_OPTION, 0, abort, 2)))
@@ -710,7 +459,7 @@ def test_the_heartbeat_event_happens_when_the_consumer_time_runs_out(
 @pytest.mark.parametrize("reset_code", [0x0000, 0x0042])
 def test_heartbeat_return_resets_the_error(make_rig: Callable[..., Rig],
                                            reset_code: int) -> None:
-    sim, client = make_rig(quirks=can_drives.Quirks(emcy_reset_code=reset_code))
+    sim, client = make_rig(quirks=Quirks(emcy_reset_code=reset_code))
     _running_then_controller_dies(sim, client, writes=((c4.ERROR_BEHAVIOUR, 1, 1, 1),))
     client.expect(is_emcy(1, 0x8130))
     client.send(co.heartbeat(0x7F, NmtState.OPERATIONAL))
@@ -719,70 +468,6 @@ def test_heartbeat_return_resets_the_error(make_rig: Callable[..., Rig],
     assert client.read(1, c4.ERROR_REGISTER) == 0
     assert [e.kind for e in sim.events(1) if e.kind.startswith("heartbeat")] == [
         "heartbeat_lost", "heartbeat_back"]
-
-
-# -- the loss-of-controller objects -----------------------------------------------------------
-
-
-def test_loss_objects_defaults_and_resets(make_rig: Callable[..., Rig]) -> None:
-    _, client = make_rig(quirks=can_drives.Quirks(abort_connection_default=1))
-    assert client.read(1, c4.ERROR_BEHAVIOUR, 0) == 1
-    assert client.read(1, c4.ERROR_BEHAVIOUR, 1) == 0
-    assert client.read(1, c4.ABORT_CONNECTION_OPTION, 0, signed=True) == 1
-    client.write(1, c4.ERROR_BEHAVIOUR, 1, 2, 1)
-    client.write(1, c4.ABORT_CONNECTION_OPTION, 0, 3, 2)
-    # Reset communication restores the communication area (0x1029), not 0x6007.
-    client.send(co.nmt(NmtCommand.RESET_COMMUNICATION, 1))
-    client.expect(lambda f: f.cob_id == 0x701)
-    assert client.read(1, c4.ERROR_BEHAVIOUR, 1) == 0
-    assert client.read(1, c4.ABORT_CONNECTION_OPTION, 0, signed=True) == 3
-    client.send(co.nmt(NmtCommand.RESET_NODE, 1))
-    client.expect(lambda f: f.cob_id == 0x701)
-    assert client.read(1, c4.ABORT_CONNECTION_OPTION, 0, signed=True) == 1
-    # Values CiA does not define are refused.
-    assert client.abort_code(co.sdo_download(1, c4.ERROR_BEHAVIOUR, 1, 3, 1)) == 0x06090030
-    assert client.abort_code(co.sdo_download(1, c4.ABORT_CONNECTION_OPTION, 0, 4, 2)) \
-        == 0x06090030
-    assert client.abort_code(co.sdo_download(1, c4.ERROR_BEHAVIOUR, 0, 2, 1)) == 0x06010002
-    client.write(1, c4.ERROR_BEHAVIOUR, 1, 0x80, 1)  # manufacturer-specific: accepted
-
-
-@pytest.mark.parametrize("access", can_drives.LOSS_OBJECT_ACCESS)
-@pytest.mark.parametrize(("index", "sub", "field"), [
-    (c4.ERROR_BEHAVIOUR, 1, "error_behaviour_access"),
-    (c4.ABORT_CONNECTION_OPTION, 0, "abort_connection_access")])
-def test_loss_object_access_quirks(make_rig: Callable[..., Rig], access: str, index: int,
-                                   sub: int, field: str) -> None:
-    _, client = make_rig(quirks=can_drives.Quirks(**{field: access}))  # type: ignore[arg-type]
-    write = co.sdo_download(1, index, sub, 2, 1 if index == c4.ERROR_BEHAVIOUR else 2)
-    expected = {"missing": 0x06020000, "no_subindex": 0x06090011}.get(access)
-    if expected is not None:
-        assert client.abort_code(co.sdo_upload(1, index, sub)) == expected
-        assert client.abort_code(write) == expected
-        return
-    before = client.read(1, index, sub)
-    if access == "read_only":
-        assert client.abort_code(write) == 0x06010002
-    else:
-        assert isinstance(client.sdo(write), co.SdoReply)
-    assert client.read(1, index, sub) == (2 if access == "rw" else before)
-
-
-def test_a_drive_may_support_only_some_abort_connection_codes(
-        make_rig: Callable[..., Rig]) -> None:
-    _, client = make_rig(quirks=can_drives.Quirks(abort_connection_values=(0, 1)))
-    client.write(1, c4.ABORT_CONNECTION_OPTION, 0, 1, 2)
-    assert client.abort_code(co.sdo_download(1, c4.ABORT_CONNECTION_OPTION, 0, 3, 2)) \
-        == 0x06090030
-
-
-def test_quirks_are_checked() -> None:
-    for bad in ({"abort_trigger": "never"}, {"error_behaviour_access": "rw-ish"},
-                {"quick_stop_option": 5}, {"emcy_reset_code": 0x0100},
-                {"leaving_operational": "drifts"}, {"abort_quick_stop_as": "coast"}):
-        with pytest.raises(ValueError):
-            can_drives.Quirks(**bad)  # type: ignore[arg-type]
-
 
 def test_mute_is_a_cut_cable(make_rig: Callable[..., Rig]) -> None:
     sim, client = make_rig(DriveSpec(1), DriveSpec(2))
@@ -793,7 +478,7 @@ def test_mute_is_a_cut_cable(make_rig: Callable[..., Rig]) -> None:
     client.write(1, c4.PRODUCER_HEARTBEAT, 0, 20, 2)
     client.enable(1)
     stop = threading.Event()
-    beater = threading.Thread(target=_beating, args=(client, 0x7F, stop))
+    beater = threading.Thread(target=send_heartbeats, args=(client, 0x7F, stop))
     beater.start()
     try:
         time.sleep(0.05)
@@ -811,21 +496,6 @@ def test_mute_is_a_cut_cable(make_rig: Callable[..., Rig]) -> None:
     sim.set_mute(1, False)
     assert client.read(1, c4.ERROR_REGISTER) & 0x10
     assert sim.counters.muted > 0
-
-
-def test_drives_hear_each_others_heartbeats(make_rig: Callable[..., Rig]) -> None:
-    sim, client = make_rig(DriveSpec(1), DriveSpec(2))
-    client.write(1, c4.PRODUCER_HEARTBEAT, 0, 20, 2)
-    client.write(2, c4.CONSUMER_HEARTBEAT, 1, (1 << 16) | 100, 4)
-    client.write(2, c4.ABORT_CONNECTION_OPTION, 0, 1, 2)
-    client.configure(2)
-    client.enable(2)
-    time.sleep(0.15)
-    assert sim.drive_state(2) is DriveState.OPERATION_ENABLED
-    sim.silence_heartbeat(1)
-    client.expect(is_emcy(2, 0x8130))
-    wait_until(lambda: sim.drive_state(2) is DriveState.FAULT)
-
 
 def test_power_cycle(make_rig: Callable[..., Rig]) -> None:
     sim, client = make_rig(DriveSpec(1, acceleration=500_000))
@@ -854,94 +524,3 @@ def test_power_cycle(make_rig: Callable[..., Rig]) -> None:
     client.expect(lambda f: f.cob_id == 0x701)
     client.expect(is_emcy(1, 0x5000))
     wait_until(lambda: sim.drive_state(1) is DriveState.FAULT)
-
-
-# -- robustness, CLI --------------------------------------------------------------------------
-
-
-def test_garbage_does_not_crash_it(make_rig: Callable[..., Rig]) -> None:
-    sim, client = make_rig()
-    rng = random.Random(402)
-    for _ in range(400):
-        kind = rng.random()
-        data = bytes(rng.randrange(256) for _ in range(rng.randrange(9)))
-        if kind < 0.1:
-            msg = can.Message(arbitration_id=rng.randrange(1 << 29), data=data,
-                              is_extended_id=True)
-        elif kind < 0.15:
-            msg = can.Message(arbitration_id=0x701, is_remote_frame=True, dlc=1,
-                              is_extended_id=False)
-        elif kind < 0.2:
-            msg = can.Message(is_error_frame=True)
-        else:
-            cob = rng.choice([0x000, 0x080, 0x081, 0x181, 0x201, 0x581, 0x601, 0x701,
-                              0x7E5, rng.randrange(0x800)])
-            msg = can.Message(arbitration_id=cob, data=data, is_extended_id=False)
-        client.bus.send(msg)
-    client.drain(0.2)
-    wait_until(lambda: sim.counters.frames_in >= 400)
-    assert sim.counters.malformed > 0
-    assert sim.counters.foreign > 0
-    assert client.read(1, c4.DEVICE_TYPE) == 0x00020192  # still serving
-    assert sim.running
-    assert len(sim.received()) >= 300
-
-
-def test_echo_filter_drops_own_frames() -> None:
-    """udp_multicast hands a sender its own frames back; emulate it on a virtual bus."""
-    channel = _channel()
-    client = Client(channel)
-    sim = CanDriveSimulator([DriveSpec(1)], channel=channel, echo_filter=True,
-                            receive_own_messages=True)
-    try:
-        sim.start()
-        assert client.read(1, c4.DEVICE_TYPE) == 0x00020192
-        client.write(1, c4.PRODUCER_HEARTBEAT, 0, 20, 2)
-        client.drain(0.1)
-        assert sim.counters.echoes >= 3  # boot-up, replies, heartbeats
-        assert all(f.cob_id in (0x601,) for _, f in sim.received())
-    finally:
-        sim.stop()
-        client.close()
-
-
-def test_counters_and_logs(make_rig: Callable[..., Rig]) -> None:
-    sim, client = make_rig()
-    client.read(1, c4.STATUSWORD)
-    snap = sim.counters_snapshot()
-    assert snap.frames_in >= 1 and snap.frames_out >= 2  # boot-up and the reply
-    t, frame = sim.received()[-1]
-    assert frame == co.sdo_upload(1, c4.STATUSWORD, 0)
-    assert abs(t - time.monotonic()) < 5
-    assert sim.sent()[0][1] == co.heartbeat(1, NmtState.BOOTUP)
-
-
-def test_drive_spec_validation() -> None:
-    with pytest.raises(ValueError):
-        DriveSpec(0)
-    with pytest.raises(ValueError):
-        DriveSpec(1, position=10, max_position=5)
-    with pytest.raises(ValueError):
-        CanDriveSimulator([DriveSpec(1), DriveSpec(1)])
-    with pytest.raises(ValueError):
-        CanDriveSimulator([])
-
-
-def test_main_serves_until_done(capsys: pytest.CaptureFixture[str]) -> None:
-    channel = _channel()
-    client = Client(channel)
-    try:
-        rc = can_drives.main(["--channel", channel, "--nodes", "1,2",
-                              "--node", "7:100:-500:500:2000", "--duration", "0.2"])
-        assert rc == 0
-        out = capsys.readouterr().out
-        assert out.count("\n") == 1
-        assert "drives 1,2,7 " in out and channel in out
-        assert sorted(boot_ups(client.drain(0.05))) == [1, 2, 7]
-    finally:
-        client.close()
-    with pytest.raises(SystemExit) as exc:
-        can_drives.main(["--node", "1:2"])
-    assert exc.value.code == 2
-    with pytest.raises(SystemExit):
-        can_drives.main(["--nodes", "1,200"])

@@ -1,0 +1,192 @@
+"""The built-in drivers' functions, named by their entries in `daemon/devices/registry.py`:
+for each driver, how it is built from the configuration, probed, simulated and its keys
+checked. Each imports its driver when called, never at import time, so building a hardware
+daemon imports no simulator code."""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+from daemon.config import Config
+from daemon.devices.registry import BuildContext, DeviceConfigError, SimulateRequest
+
+
+def fake_arm(ctx: BuildContext) -> Any:
+    return ctx.fakes()[0]
+
+
+def fake_emg(ctx: BuildContext) -> Any:
+    return ctx.fakes()[1]
+
+
+def fake_glove(ctx: BuildContext) -> Any:
+    return ctx.fakes()[2]
+
+
+# Each driver's rules across its keys. A "sim" device is served in that driver's wire protocol
+# by `bento-lfd simulate`, so its rules apply to "sim" too.
+def check_dynamixel(cfg: Config) -> None:
+    from drivers.dynamixel import settings
+
+    settings.check(cfg.arm, cfg.daemon.tick_s)
+
+
+def check_canopen(cfg: Config) -> None:
+    from drivers.canopen import settings
+    from drivers.dynamixel.settings import check_timing
+
+    # The Dynamixel keys' timing rules have always applied to every arm driver.
+    check_timing(cfg.arm, cfg.daemon.tick_s)
+    settings.check(cfg.arm, cfg.daemon.tick_s)
+
+
+def check_trigno(cfg: Config) -> None:
+    from drivers.trigno import settings
+
+    settings.check(cfg.emg, cfg.daemon.tick_s)
+
+
+def check_cyberglove(cfg: Config) -> None:
+    from drivers.cyberglove import settings
+
+    settings.check(cfg.glove, cfg.daemon.tick_s)
+
+
+def dynamixel_arm(ctx: BuildContext) -> Any:
+    from drivers.dynamixel.driver import BentoArm
+
+    cfg = ctx.cfg
+    a = cfg.arm
+    return BentoArm.from_config(a, max_velocity=cfg.safety.max_velocity, retries=a.retries,
+                                margin_s=a.timeout_margin_s, watchdog_s=a.watchdog_s,
+                                lookahead_s=a.lookahead_s,
+                                temperature_warning_c=a.temperature_warning_c,
+                                temperature_error_c=a.temperature_error_c)
+
+
+async def probe_dynamixel(cfg: Config) -> dict[str, Any]:
+    from drivers.dynamixel.probe import probe
+
+    a = cfg.arm
+    ids = [a.joints.get(n).id for n in a.joints.names()]
+    try:
+        servos = await probe(a.port, a.baud, a.protocol, ids)
+    except Exception as exc:
+        servos = [{"error": str(exc)}]
+    return {"port": a.port, "baud": a.baud, "protocol": a.protocol, "servos": servos}
+
+
+def simulate_servo_bus(cfg: Config, request: SimulateRequest) -> int:
+    from drivers.sim.dynamixel import servo_bus
+
+    argv = ["--protocol", str(cfg.arm.protocol), "--baud", str(cfg.arm.baud)]
+    if request.link:
+        argv += ["--link", request.link]
+    return servo_bus.main(argv)
+
+
+def canopen_arm(ctx: BuildContext) -> Any:
+    from drivers.canopen.driver import CanArm
+
+    try:
+        return CanArm.from_config(ctx.cfg.arm, max_velocity=ctx.cfg.safety.max_velocity)
+    except ValueError as exc:
+        raise DeviceConfigError(f"arm: {exc}") from None
+
+
+async def probe_canopen(cfg: Config) -> dict[str, Any]:
+    from drivers.canopen.probe import probe
+
+    a = cfg.arm
+    nodes = [a.joints.get(n).id for n in a.joints.names()]
+    try:
+        report = await probe(a.can_interface, a.can_channel, nodes,
+                             bitrate=a.can_bitrate if a.can_interface != "socketcan" else None,
+                             sdo_timeout_s=a.sdo_timeout_s)
+    except Exception as exc:
+        return {"channel": a.can_channel, "error": str(exc)}
+    for node, name in zip(report.get("nodes", []), a.joints.names(), strict=False):
+        node["joint"] = name
+    return report
+
+
+def simulate_can_drives(cfg: Config, request: SimulateRequest) -> int:
+    from daemon.devices.simulated import serve_can_drives
+
+    return serve_can_drives(cfg)
+
+
+def trigno(ctx: BuildContext) -> Any:
+    from drivers.trigno.driver import TrignoEmg
+    from policy.roll import estimator_for
+
+    e = ctx.cfg.emg
+    roll = functools.partial(estimator_for, axis=tuple(e.forearm_axis),
+                             time_constant_s=e.roll_time_constant_s)
+    # Every slot the daemon uses must hold a paired, active sensor (checked at connect).
+    slots = {**dict.fromkeys(e.biceps, "emg.biceps"), **dict.fromkeys(e.triceps, "emg.triceps"),
+             e.wrist_imu: "emg.wrist_imu"}
+    return TrignoEmg(e.host, e.command_port, e.emg_port, e.aux_port, port_set=e.port_set,
+                     wrist_imu=e.wrist_imu, slots=slots, roll_factory=roll,
+                     stale_timeout_s=e.stale_timeout_s)
+
+
+async def probe_trigno(cfg: Config) -> dict[str, Any]:
+    from drivers.trigno.probe import probe
+
+    e = cfg.emg
+    try:
+        return {"host": e.host, **await probe(e.host, e.command_port, e.emg_port, e.aux_port,
+                                              port_set=e.port_set)}
+    except Exception as exc:
+        return {"host": e.host, "error": str(exc)}
+
+
+def simulate_trigno(cfg: Config, request: SimulateRequest) -> int:
+    from drivers.sim.trigno import server
+
+    e = cfg.emg
+    argv = ["--seed", str(request.seed), "--host", e.host,
+            "--command-port", str(e.command_port), "--emg-port", str(e.emg_port),
+            "--aux-port", str(e.aux_port), "--port-set", e.port_set,
+            "--wrist-imu", str(e.wrist_imu),
+            "--biceps", ",".join(map(str, e.biceps)),
+            "--triceps", ",".join(map(str, e.triceps))]
+    return server.main(argv)
+
+
+def cyberglove(ctx: BuildContext) -> Any:
+    from drivers.cyberglove.calibration import GloveCalibrationError
+    from drivers.cyberglove.driver import CyberGlove
+
+    cfg = ctx.cfg
+    g = cfg.glove
+    try:
+        return CyberGlove(g.port, g.baud, n_sensors=g.sensors, rate_hz=g.rate_hz,
+                          calibration=g.calibration,
+                          target_stale_s=cfg.safety.target_stale_s)  # bounds a buzz's pause
+    except GloveCalibrationError as exc:
+        raise DeviceConfigError(f"glove.calibration: {exc}") from None
+
+
+async def probe_cyberglove(cfg: Config) -> dict[str, Any]:
+    from drivers.cyberglove.probe import probe
+
+    try:
+        return {"port": cfg.glove.port, **await probe(cfg.glove.port, cfg.glove.baud)}
+    except Exception as exc:
+        return {"port": cfg.glove.port, "error": str(exc)}
+
+
+def simulate_glove(cfg: Config, request: SimulateRequest) -> int:
+    from daemon.devices.simulated import person_for
+    from drivers.sim.cyberglove import glove
+
+    argv = ["--sensors", str(cfg.glove.sensors), "--rate", str(cfg.glove.rate_hz),
+            "--seed", str(request.seed)]
+    if request.link:
+        argv += ["--link", request.link]
+    return glove.main(argv, person=person_for(cfg, request.seed))
+
+
