@@ -39,8 +39,8 @@ from daemon.config import Config, from_mapping, load
 from daemon.core.controller import Mode
 from daemon.core.runtime import Daemon
 from daemon.core.startup import RunOptions
-from daemon.devices.registry import Devices
-from daemon.devices.simulated import build_devices, person_for
+from daemon.devices.registry import Devices, build_devices
+from daemon.devices.simulated import person_for
 from drivers.sim.fakes import fakes_from_config
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -5,6 +5,11 @@ emg --timed` (rest, then a maximal contraction of each muscle) runs through the 
 driver against the simulator, the simulated person following its printed cues; the file it
 writes is the `emg.calibration` of both phases (the simulated Trigno streams surface-EMG
 amplitudes, and the daemon refuses an uncalibrated Trigno).
+Each phase's three wire-level simulators run in a process of their own
+(`daemon.app.simulator_process`, the `simulate all` rig; the person of Phase III another seed,
+the calibration's following its cues through the process's stdin), so the daemon, in this
+process, is measured as it will run: its tick timing and EMG-to-command latency per phase,
+and the demonstration rows each recording gave, go into `report.md` and `results.json`.
 Phase I records a demonstration by the virtual person with the daemon in `record` mode
 (elbow by proportional EMG control, wrist and hand teleoperated toward the glove/IMU targets);
 Phase II trains the learners on it (45 minutes of experience by default); Phase III runs the
@@ -21,6 +26,7 @@ import asyncio
 import contextlib
 import dataclasses
 import json
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -30,6 +36,14 @@ from typing import Any
 
 import numpy as np
 
+from daemon.app.demo_report import (
+    DemoResult,
+    PhaseTimes,
+    phase_timing,
+    render_report,
+    rows_used,
+    simulator_modules,
+)
 from daemon.app.progress import ProgressBar
 from daemon.config import Config
 from daemon.core import learners
@@ -41,48 +55,15 @@ from policy.demonstration import Demonstration
 from policy.emg_calibration import load_calibration, save_calibration
 from policy.training import Replay, TrainingResult, reactive_replay, train, warm_up
 
-# A factory of (configuration, devices) contexts: the wire-level simulators by default.
-RigFactory = Callable[[Config, int], Any]
+# A factory of (configuration, devices) contexts, `make_rig(cfg, seed, follow_cues=...)`, with
+# `hear(text)` and `info`: by default the simulators' process (SimulatorProcess).
+RigFactory = Callable[..., Any]
 
 
 # The demo's calibration: shorter holds than a clinic's 5 s, ample for the simulated person
 # (it reacts within 0.45 s and reaches the new level 0.4 s later).
 CALIBRATION_HOLD_S = 3.0
 CALIBRATION_PREPARE_S = 2.0
-
-
-@dataclass
-class PhaseTimes:
-    calibrate_s: float = 0.0
-    record_s: float = 0.0
-    train_s: float = 0.0
-    deploy_s: float = 0.0
-
-
-@dataclass
-class DemoResult:
-    out: Path
-    joints: tuple[str, ...]
-    deployed_mae: dict[str, float]
-    reactive_mae: dict[str, float]
-    curve_first: dict[str, float]
-    curve_last: dict[str, float]
-    training: dict[str, Any]
-    demonstration_rows: int
-    deploy_rows: int
-    times: PhaseTimes = field(default_factory=PhaseTimes)
-    files: dict[str, str] = field(default_factory=dict)
-    calibration: dict[str, Any] = field(default_factory=dict)
-
-    def as_json(self) -> dict[str, Any]:
-        return {"joints": {j: {"deployed_mae": self.deployed_mae[j],
-                               "reactive_mae": self.reactive_mae[j],
-                               "training_first_window_mae": self.curve_first[j],
-                               "training_last_window_mae": self.curve_last[j]}
-                           for j in self.joints},
-                "training": self.training, "demonstration_rows": self.demonstration_rows,
-                "deploy_rows": self.deploy_rows, "emg_calibration": self.calibration,
-                "wall_s": dataclasses.asdict(self.times), "files": self.files}
 
 
 class Reporter:
@@ -112,21 +93,30 @@ class _Session:
     rep: Reporter
     setup: learners.LearnerSetup
     times: PhaseTimes = field(default_factory=PhaseTimes)
+    timing: dict[str, dict[str, Any]] = field(default_factory=dict)  # phase → tick timing
+    rows_used: dict[str, dict[str, Any]] = field(default_factory=dict)  # phase → export
+    simulators: dict[str, dict[str, Any]] = field(default_factory=dict)  # phase → process
 
     def demonstration(self, recording: Path) -> tuple[Demonstration, Any]:
         """The tick-rate table of a recording, and the export's report on it."""
         limits, bounds = demonstration_checks(self.cfg, self.setup.joints)
         return demonstration_from_recording(recording, self.setup.joints,
                                             tick_s=self.setup.tick_s, limits=limits,
-                                            velocity_bounds=bounds)
+                                            velocity_bounds=bounds,
+                                            min_episode_s=self.cfg.training.min_episode_s)
 
 
-async def _run_phase(s: _Session, seed: int, options: RunOptions, seconds: float,
-                     label: str) -> Any:
-    """The daemon on a fresh rig (the person of `seed`) for `seconds`; its summary."""
-    async with s.make_rig(s.cfg, seed) as (real_cfg, devices):
-        daemon = Daemon(real_cfg, devices, options)
-        return await _watch(daemon, seconds, label, s.rep)
+async def _run_phase(s: _Session, phase: str, seed: int, options: RunOptions, seconds: float,
+                     label: str) -> None:
+    """The daemon on a fresh rig (the person of `seed`) for `seconds`; keeps its timing."""
+    rig = s.make_rig(s.cfg, seed, follow_cues=False)
+    try:
+        async with rig as (real_cfg, devices):
+            daemon = Daemon(real_cfg, devices, options)
+            summary = await _watch(daemon, seconds, label, s.rep)
+    finally:
+        s.simulators[phase] = rig.info
+    s.timing[phase] = phase_timing(summary)
 
 
 async def _calibrate(s: _Session, path: Path) -> dict[str, Any]:
@@ -135,19 +125,19 @@ async def _calibrate(s: _Session, path: Path) -> dict[str, Any]:
     from daemon.app.calibrate_emg import run_calibration
 
     cfg, seed, rep = s.cfg, s.seed, s.rep
-    rig = s.make_rig(cfg, seed)
-    async with rig as (real_cfg, devices):
-        # The person hears the printed cues (the rig's simulator passes them on).
-        ears = getattr(getattr(rig, "sims", None), "trigno", None)
+    rig = s.make_rig(cfg, seed, follow_cues=True)
 
-        def say(text: str) -> None:
-            rep.phase(f"  {text}")
-            if ears is not None:
-                ears.hear(text)
+    def say(text: str) -> None:  # the person hears the printed cues
+        rep.phase(f"  {text}")
+        rig.hear(text)
 
-        norm, how = await run_calibration(devices.emg, real_cfg, timed=True, say=say,
-                                          hold_s=CALIBRATION_HOLD_S,
-                                          prepare_s=CALIBRATION_PREPARE_S)
+    try:
+        async with rig as (real_cfg, devices):
+            norm, how = await run_calibration(devices.emg, real_cfg, timed=True, say=say,
+                                              hold_s=CALIBRATION_HOLD_S,
+                                              prepare_s=CALIBRATION_PREPARE_S)
+    finally:
+        s.simulators["calibrate"] = rig.info
     how.update({"by": "bento-lfd demo", "person_seed": seed})
     save_calibration(path, norm, tau=cfg.emg.tau, how=how)
     load_calibration(path, n_channels=norm.n_channels, tau=cfg.emg.tau)  # as the daemon will
@@ -195,10 +185,12 @@ def _record_phase(s: _Session, record_s: float) -> tuple[Path, Demonstration]:
     s.rep.phase(f"Phase I: recording a {record_s:g} s demonstration by the virtual person "
                 "(elbow by EMG, wrist and hand teleoperated)")
     t = time.perf_counter()
-    asyncio.run(_run_phase(s, s.seed, RunOptions(mode=Mode.RECORD, duration_s=record_s,
-                                                 record_dir=rec1), record_s, "recording"))
+    asyncio.run(_run_phase(s, "record", s.seed,
+                           RunOptions(mode=Mode.RECORD, duration_s=record_s, record_dir=rec1),
+                           record_s, "recording"))
     s.times.record_s = time.perf_counter() - t
     demo, export = s.demonstration(rec1)
+    s.rows_used["record"] = rows_used(export)
     s.rep.phase(f"  {export}")
     return rec1, demo
 
@@ -233,11 +225,13 @@ def _deploy_phase(s: _Session, deploy_s: float, weights: Path
     s.rep.phase(f"Phase III: deploying the learned policy for {deploy_s:g} s while the person "
                 "moves afresh")
     t = time.perf_counter()
-    asyncio.run(_run_phase(s, s.seed + 1,
+    asyncio.run(_run_phase(s, "deploy", s.seed + 1,
                            RunOptions(mode=Mode.DEPLOY, duration_s=deploy_s, record_dir=rec3,
                                       weights=weights), deploy_s, "deploying"))
     s.times.deploy_s = time.perf_counter() - t
-    test, _ = s.demonstration(rec3)
+    test, export = s.demonstration(rec3)
+    s.rows_used["deploy"] = rows_used(export)
+    s.rep.phase(f"  {export}")
     deployed = {j: float(np.mean(np.abs(test.targets[j] - test.measured[j])))
                 for j in setup.joints}
     base = reactive_replay(test, setup.joints, setup.space.joints, setup.bounds, setup.tick_s)
@@ -288,7 +282,10 @@ def run_demo(cfg: Config, out: Path, make_rig: RigFactory, *, record_s: float = 
     first, last = _curve_ends(result, s.setup.joints)
 
     res = DemoResult(out, s.setup.joints, deployed, reactive, first, last, training,
-                     len(demo.t), len(test.t), s.times, calibration=calibration)
+                     len(demo.t), len(test.t), s.times, calibration=calibration,
+                     timing=s.timing, rows_used=s.rows_used,
+                     simulators={"demo_pid": os.getpid(), "phases": s.simulators,
+                                 "simulator_modules_in_demo_process": simulator_modules()})
     res.files = {"weights": str(weights), "recording_phase1": str(rec1),
                  "recording_phase3": str(rec3), "emg_calibration": str(cal_path)}
     if plots:
@@ -299,41 +296,3 @@ def run_demo(cfg: Config, out: Path, make_rig: RigFactory, *, record_s: float = 
     (out / "results.json").write_text(json.dumps(res.as_json(), indent=2) + "\n")
     s.rep.phase("done")
     return res
-
-
-def render_report(r: DemoResult, cfg: Config, record_s: float, deploy_s: float,
-                  minutes: float) -> str:
-    cal = r.calibration
-    slots = cal.get("slots", {})
-    levels = ", ".join(f"slot {s} ({v['muscle']}) {v['rest_v'] * 1e6:.1f} µV / "
-                       f"{v['mvc_v'] * 1e3:.3f} mV" for s, v in slots.items())
-    lines = [
-        "# bento-lfd demo report", "",
-        "The EMG was calibrated first, as a clinician would: the timed procedure of "
-        f"`bento-lfd calibrate emg --timed` ({cal.get('hold_s', 0):g} s holds, cues "
-        f"{cal.get('prepare_s', 0):g} s ahead) ran through the real Trigno driver against the "
-        "simulator, the simulated person following its printed cues (rest, then a maximal "
-        f"contraction of biceps and triceps), and both phases used the file it wrote, "
-        f"`{Path(cal.get('file', 'emg-calibration.json')).name}` (rest / MVC: {levels}).", "",
-        f"Phase I recorded {record_s:g} s of the virtual person's bicep curls "
-        f"({r.demonstration_rows} demonstration rows at {cfg.daemon.tick_s * 1e3:g} ms); "
-        f"Phase II trained {minutes:g} min of experience in {r.times.train_s:.1f} s; "
-        f"Phase III deployed the learned policy for {deploy_s:g} s on a fresh performance "
-        f"({r.deploy_rows} rows).", "",
-        "Mean absolute joint-angle error, radians:", "",
-        "| joint | training, first 2-min window | training, last 2-min window | "
-        "deployed learned policy | reactive baseline |",
-        "|---|---|---|---|---|",
-    ]
-    for j in r.joints:
-        lines.append(f"| {j} | {r.curve_first[j]:.3f} | {r.curve_last[j]:.3f} | "
-                     f"{r.deployed_mae[j]:.3f} | {r.reactive_mae[j]:.3f} |")
-    lines += ["", "The reactive baseline is the paper's teleoperation reference: it sees the "
-              "target and moves toward it as fast as the velocity bound allows. The learned "
-              "policy sees only the EMG, the elbow and its own joint.", "",
-              "![learning curve](learning_curve.png)", "",
-              "![trajectories](trajectories.png)", "",
-              f"Wall time: calibration {r.times.calibrate_s:.0f} s, recording "
-              f"{r.times.record_s:.0f} s, training {r.times.train_s:.1f} s, "
-              f"deployment {r.times.deploy_s:.0f} s.", ""]
-    return "\n".join(lines)

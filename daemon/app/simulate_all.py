@@ -25,19 +25,28 @@ a shared machine); the written configuration carries the real ports either way, 
 arm's reply-timeout margin raised to `daemon.devices.simulated.SIM_TIMEOUT_MARGIN_S` (the servo
 simulator is a Python thread, slower to answer than a servo). `--link-dir DIR` also serves
 the ptys as DIR/arm and DIR/glove, paths that stay the same from run to run.
+
+`follow_cues` (the demo's calibration) has the person follow the cue lines read from stdin,
+as `python -m drivers.sim.trigno.server --follow-cues` does: the lines `bento-lfd calibrate
+emg --timed` prints. `python -m daemon.app.simulate_all [--config F] [--seed N]
+[--config-out FILE] [--follow-cues]` is the entry point `bento-lfd demo` starts in a process
+of its own.
 """
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import contextlib
 import dataclasses
 import logging
 import signal
 import sys
+import threading
+from collections.abc import Sequence
 from pathlib import Path
 
-from daemon.config import Config, dump_toml
+from daemon.config import Config, ConfigError, dump_toml, load
 from daemon.devices.simulated import WireSimulators
 from policy.files import write_atomic
 
@@ -67,9 +76,32 @@ def _header(seed: int, base: Config) -> list[str]:
             "are valid only while they serve."]
 
 
+def follow_cues(sims: WireSimulators, loop: asyncio.AbstractEventLoop) -> None:
+    """The person hears each line read from stdin (in a thread: a blocking read must not hold
+    up the loop); the reading ends at end of input or once the loop has closed."""
+
+    def read() -> None:
+        for line in sys.stdin:
+            try:
+                loop.call_soon_threadsafe(_hear, sims, line)
+            except RuntimeError:  # the loop closed: the simulators have stopped
+                return
+
+    threading.Thread(target=read, name="simulate-all-cues", daemon=True).start()
+
+
+def _hear(sims: WireSimulators, line: str) -> None:
+    if sims.trigno is not None:
+        task = sims.trigno.hear(line)
+        if task is not None:
+            log.info("the person heard the cue %r", task)
+
+
 async def serve(cfg: Config, *, seed: int = 0, config_out: Path | None = None,
-                link_dir: Path | None = None, emg_ports: str = "ephemeral") -> int:
-    """Serve until SIGINT/SIGTERM; the exit code."""
+                link_dir: Path | None = None, emg_ports: str = "ephemeral",
+                cues: bool = False) -> int:
+    """Serve until SIGINT/SIGTERM (the person following stdin's cue lines if `cues`); the
+    exit code."""
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):  # before anything starts: always a clean stop
@@ -100,6 +132,8 @@ async def serve(cfg: Config, *, seed: int = 0, config_out: Path | None = None,
                       file=sys.stderr)
                 return 2
             written = True
+        if cues:
+            follow_cues(sims, loop)
         for line in locations(sims, real):
             print(line, flush=True)
         if written:
@@ -115,7 +149,8 @@ async def serve(cfg: Config, *, seed: int = 0, config_out: Path | None = None,
 
 
 def main(cfg: Config, *, seed: int = 0, config_out: str | None = None,
-         link_dir: str | None = None, emg_ports: str = "ephemeral") -> int:
+         link_dir: str | None = None, emg_ports: str = "ephemeral",
+         cues: bool = False) -> int:
     """`bento-lfd simulate all` with the parsed options; the exit code."""
     if seed < 0:
         print(f"{PROG}: --seed must be >= 0, got {seed}", file=sys.stderr)
@@ -134,4 +169,29 @@ def main(cfg: Config, *, seed: int = 0, config_out: str | None = None,
             return 2
     out = Path(config_out) if config_out is not None else None
     return asyncio.run(serve(cfg, seed=seed, config_out=out, link_dir=links,
-                             emg_ports=emg_ports))
+                             emg_ports=emg_ports, cues=cues))
+
+
+def entry(argv: Sequence[str] | None = None) -> int:
+    """`python -m daemon.app.simulate_all`: what `bento-lfd demo` starts for each phase."""
+    ap = argparse.ArgumentParser(prog="python -m daemon.app.simulate_all",
+                                 description="The three wire-level simulators, as "
+                                             "`bento-lfd simulate all` serves them.")
+    ap.add_argument("--config", metavar="F", help="base configuration (default: defaults)")
+    ap.add_argument("--seed", type=int, default=0, help="virtual person seed")
+    ap.add_argument("--config-out", metavar="FILE",
+                    help="write the configuration pointing the real drivers at them")
+    ap.add_argument("--follow-cues", action="store_true",
+                    help="the person follows the cue lines read from stdin (pipe in "
+                         "`bento-lfd calibrate emg --timed`)")
+    args = ap.parse_args(argv)
+    try:
+        cfg = load(args.config)
+    except ConfigError as exc:
+        print(f"{PROG}: {exc}", file=sys.stderr)
+        return 2
+    return main(cfg, seed=args.seed, config_out=args.config_out, cues=args.follow_cues)
+
+
+if __name__ == "__main__":
+    sys.exit(entry())

@@ -268,6 +268,9 @@ class TrainingConfig:
     minutes: float = opt(45.0, "experience per training run", "min", positive)
     window_s: float = opt(120.0, "learning-curve window", "s", positive)
     seed: int = opt(0, "random seed of a training run", "", non_negative)
+    min_episode_s: float = opt(10.0, "shortest run of complete tick rows a recording's "
+                               "demonstration keeps as an episode (shorter runs are left out)",
+                               "s", positive)
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,10 @@
 
 The recording's streams are declared here once (`tick_columns`, `emg_columns`, `IMU_COLUMNS`,
 `glove_columns`) and each is filled by one method of `SessionRecording`; the recording's `t`
-columns are monotonic seconds since the session started (`t0`). `status_snapshot` builds
+columns are monotonic seconds since the session started (`t0`). A tick row holds both the
+tick's deadline on the tick grid (`t_sched`) and the clock read after the arm read (`t`, which
+bus-reply jitter moves); its `index` is the grid index, so a skipped tick or a lost row shows as
+an index jump. `status_snapshot` builds
 the status socket's reply, `run_summary` what `bento-lfd run` prints at the end.
 """
 
@@ -36,8 +39,13 @@ Columns = list[tuple[str, str]]
 
 
 def tick_columns(joints: tuple[str, ...], learned: tuple[str, ...]) -> Columns:
-    """One row per tick: timing, mode and faults, then per joint, then per learned joint."""
-    cols = [("t", "<f8"), ("index", "<i8"), ("lateness_s", "<f8"), ("mode", "<u1"),
+    """One row per tick: timing, mode and faults, then per joint, then per learned joint.
+
+    `t`: session time read after the arm read; `t_sched`: the tick's deadline on the grid
+    (session time, NaN on the final-stop row, which is no tick of the grid); `index`: the grid
+    index; `lateness_s`: how late the tick woke (so `t - t_sched >= lateness_s`)."""
+    cols = [("t", "<f8"), ("t_sched", "<f8"), ("index", "<i8"), ("lateness_s", "<f8"),
+            ("mode", "<u1"),
             ("faulted", "<u1"), ("arm_age_s", "<f8"), ("emg_age_s", "<f8"),
             ("emg_diff", "<f8"), ("elbow", "<f8"), ("elbow_vel", "<f8")]
     for j in joints:
@@ -95,6 +103,7 @@ class SessionRecording:
         row = self._row
         c = controller
         row["t"] = now - self.t0
+        row["t_sched"] = info.deadline - self.t0
         row["index"] = info.index
         row["lateness_s"] = info.lateness_s
         row["mode"] = MODE_CODE[c.mode]
@@ -119,9 +128,12 @@ class SessionRecording:
 
     def final_stop(self, now: float, index: int, faulted: bool) -> None:
         """The stop sent at shutdown, as the last tick row: the last tick's measurements
-        with zero commands and actions (events.jsonl says what was sent)."""
+        with zero commands and actions (events.jsonl says what was sent). It was not
+        scheduled on the tick grid: `t_sched` and `lateness_s` are NaN, so an export leaves it
+        out as incomplete."""
         row = self._row
         row["t"] = now - self.t0
+        row["t_sched"] = math.nan
         row["index"] = index
         row["lateness_s"] = math.nan
         row["faulted"] = faulted

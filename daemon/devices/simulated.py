@@ -1,13 +1,12 @@
 """Simulated devices fitted to a configuration: the virtual person, the in-process devices of
-the "sim" drivers, and a rig of wire-level simulators to stand in for the hardware.
+the "sim" drivers, and the wire-level simulators that stand in for the hardware.
 
-Imported only when a simulated driver is configured, or by the demo and `simulate`.
-`WireSimulators` starts
-the three wire-level simulators — the Bento Arm's servo bus on a pty, the Trigno SDK server on
-loopback, the CyberGlove on a pty — driven by one virtual person from one start time, and
-gives the configuration that points the real drivers at them; `SimulatedRig` runs them in
-process with those drivers (`bento-lfd demo`), `bento-lfd simulate all` serves them to a
-daemon in another process.
+Imported only when a simulated driver is configured, or by `simulate` (and the soak
+benchmark). `WireSimulators` starts the three wire-level simulators — the Bento Arm's servo
+bus on a pty, the Trigno SDK server on loopback, the CyberGlove on a pty — driven by one
+virtual person from one start time, and gives the configuration that points the real drivers
+at them; `bento-lfd simulate all` (daemon.app.simulate_all) serves them to a daemon in another
+process, as `bento-lfd demo` does for each phase (daemon.app.simulator_process).
 """
 
 from __future__ import annotations
@@ -18,7 +17,7 @@ import time
 from typing import Any
 
 from daemon.config import Config
-from daemon.devices.registry import DeviceConfigError, Devices, build_devices
+from daemon.devices.registry import DeviceConfigError
 from drivers.sim.fakes import fakes_from_config
 from drivers.sim.person import PersonParams, VirtualPerson
 
@@ -81,8 +80,8 @@ def serve_can_drives(cfg: Config) -> int:
     return can_drives.main(argv)
 
 
-# The servo simulator answers from a Python thread: behind this process's GIL when it runs in
-# process (the demo), behind the scheduler when it runs in another (`simulate all`). Measured
+# The servo simulator answers from a Python thread, behind the scheduler when it runs in
+# another process than the daemon's (`simulate all`, the demo). Measured
 # on the 2-core VM with other work running, 750 reads at the tick rate against `simulate all`:
 # a 2 ms margin timed out on 3-12 % of transactions and lost 4-12 readings after the retry;
 # 12 ms timed out on at most 2 and lost none.
@@ -98,7 +97,7 @@ class WireSimulators:
     `SIM_TIMEOUT_MARGIN_S`); `await stop()` stops all three. The person
     watches the simulated arm's elbow, as a person watches their prosthesis, so their EMG
     tracks the curl they intend. `arm_link` / `glove_link` serve the ptys under stable
-    symlinks as well. Used by `SimulatedRig` (in process) and `bento-lfd simulate all`.
+    symlinks as well. Used by `bento-lfd simulate all` (and so by the demo).
     """
 
     def __init__(self, cfg: Config, seed: int = 0, *, emg_host: str = "127.0.0.1",
@@ -171,29 +170,3 @@ class WireSimulators:
         if self.servo is not None:
             self.servo.stop()
             self.servo = None
-
-
-class SimulatedRig:
-    """The three wire-level simulators in this process, and the real drivers pointed at them.
-
-    ``async with SimulatedRig(cfg, seed) as (cfg_real, devices):`` starts `WireSimulators`
-    (Trigno on loopback, ephemeral ports) and yields the configuration pointed at them and
-    the real drivers built from it.
-    """
-
-    def __init__(self, cfg: Config, seed: int = 0) -> None:
-        self.cfg = cfg
-        self.seed = seed
-        self.sims = WireSimulators(cfg, seed)
-        self.person = self.sims.person
-
-    async def __aenter__(self) -> tuple[Config, Devices]:
-        real = await self.sims.start()
-        try:
-            return real, build_devices(real, self.seed)
-        except BaseException:
-            await self.sims.stop()
-            raise
-
-    async def __aexit__(self, *exc: object) -> None:
-        await self.sims.stop()

@@ -1,27 +1,46 @@
 """The tick-rate demonstration table of a recording (``bento-lfd export``; ``train``/``evaluate``).
 
 The daemon records one row per learning tick in the stream named ``tick``. Its columns include
-``t``, ``emg_diff``, ``elbow``, ``elbow_vel`` and, for each learned joint J, ``target_J`` (NaN
-on ticks without a target, e.g. before the glove answers) and ``pos_J`` (J's measured angle);
-other columns are ignored. A row is a *demonstration row* when every one of those values for
-the requested joints is finite. The demonstration is the longest contiguous run of such rows:
-an incomplete row or a time gap breaks the run — a time step outside [0.5, 1.5] ticks (the
-tolerance :func:`policy.demonstration.read_csv` applies), e.g. a skipped tick, rows the
-recorder dropped or a corrupt chunk. ``t`` is re-based to start at 0. How many rows were left
-out, and why, is returned in an :class:`ExportReport` and logged as a warning.
+``t`` (the clock read after the arm read), ``t_sched`` (the tick's deadline on the tick grid,
+same clock and origin), ``index`` (the tick's grid index), ``emg_diff``, ``elbow``,
+``elbow_vel`` and, for each learned joint J, ``target_J`` (NaN on ticks without a target, e.g.
+before the glove answers) and ``pos_J`` (J's measured angle); other columns are ignored. A row
+is a *complete row* when every one of those values for the requested joints is finite (the
+final-stop row, whose ``t_sched`` is NaN, never is).
 
+Runs and episodes
+-----------------
+Gaps are found by tick index, never by time: consecutive complete rows whose ``index`` steps
+by exactly 1 form one *run*; a skipped tick, rows the recorder dropped or a damaged chunk (an
+index jump, or a repeated or backwards index) and an incomplete row split it, whereas the
+jitter of ``t`` never does. Every run of at least ``min_episode_s`` (``training.min_episode_s``;
+a run holds rows × tick seconds of experience, and at least two rows) is an *episode*; shorter
+runs are left out. The demonstration is the episodes concatenated in order, with ``t`` on the
+tick grid (row k at k × tick), so :func:`policy.demonstration.read_csv`'s spacing check holds
+exactly; the replay treats an episode boundary as it treats the wrap from the last row to the
+first (a restart: the joint keeps its position). How many rows were kept, the episodes, and
+what was left out and why are returned in an :class:`ExportReport` (and logged as a warning
+when anything was left out).
+
+Older recordings: without ``t_sched`` the scheduled time falls back to index × tick; without
+``index`` the index is ``t`` rounded to the tick grid. ``tick_s`` (the configured tick) is
+checked against the recording's own tick (the median step of ``t_sched``, else of ``t``): a
+recording made at another tick is refused, since its rows would be replayed at the wrong rate.
+
+Range checks
+------------
 The result satisfies what :func:`policy.demonstration.read_csv` checks (finite values,
 increasing ``t``, tick spacing, ``emg_diff`` in [-1, 1], and with ``limits`` and
 ``velocity_bounds`` the same ranges and margins: targets within the joint limits, measured
 angles — ``pos_J`` and, with ``"elbow"`` in ``limits``, ``elbow`` — within them give or take
 0.1 rad, ``|elbow_vel|`` within 1.5 × the elbow's bound); a kept row that violates a range
-check raises :class:`RecordingError` naming the column and the time: it is not missing data
-but a recording that does not fit the configuration (or a bug upstream).
+check raises :class:`RecordingError` naming the column and the recording's time ``t``: it is
+not missing data but a recording that does not fit the configuration (or a bug upstream).
 :func:`demonstration_checks` gives the limits and bounds a configuration implies.
 
 The recording is read with :func:`daemon.recording.reader.read_stream`, so a recording whose
 ``manifest.json`` is lost or damaged still exports (from its self-describing stream files; a
-warning says so).
+warning says so), and a damaged chunk or torn tail costs only its own rows.
 """
 
 from __future__ import annotations
@@ -32,6 +51,7 @@ import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -40,27 +60,57 @@ from daemon.recording.format import RecordingError
 from daemon.recording.reader import ReadReport, read_stream
 from policy.demonstration import TICK_TOLERANCE, Demonstration, check_demonstration, write_csv
 
-__all__ = ["TICK_STREAM", "ExportReport", "demonstration_checks", "demonstration_from_recording",
-           "export_csv"]
+__all__ = ["MIN_EPISODE_S", "TICK_STREAM", "Episode", "ExportReport", "demonstration_checks",
+           "demonstration_from_recording", "export_csv"]
 
 log = logging.getLogger(__name__)
 
 TICK_STREAM = "tick"
 BASE_COLUMNS = ("t", "emg_diff", "elbow", "elbow_vel")
+SCHED_COLUMN = "t_sched"
+#: The default shortest episode [s] (``training.min_episode_s``'s default).
+MIN_EPISODE_S = 10.0
+_SHOWN_EPISODES = 3  # episodes listed one by one in the report line; the rest are counted
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One kept run of complete tick rows."""
+
+    first_index: int  # tick index of its first row
+    first_row: int  # position of its first row in the tick stream
+    rows: int
+    seconds: float  # rows × tick: the experience it holds [s]
+    t_start: float  # scheduled session time of its first row [s]
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"first_index": self.first_index, "first_row": self.first_row,
+                "rows": self.rows, "seconds": self.seconds, "t_start": self.t_start}
+
+
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
 
 
 @dataclass(frozen=True)
 class ExportReport:
-    """How the demonstration was cut from the tick stream."""
+    """How the demonstration was cut from the tick stream, and what was left out and why.
+
+    Every row of the stream is kept, incomplete or in a run shorter than the minimum:
+    ``rows_total == rows_kept + rows_incomplete + rows_short``. ``ticks_absent`` counts the
+    ticks the index skips between rows (skipped ticks, rows the recorder dropped or rows of
+    damaged chunks); ``stream`` says what the reader skipped, in bytes."""
 
     rows_total: int  # rows in the tick stream
     rows_kept: int
     rows_incomplete: int  # rows with a NaN target or another non-finite required value
-    runs: int  # contiguous runs of complete rows found
-    first_row: int  # index of the first kept row in the tick stream
-    t_start: float  # recording time of the first kept row [s]
-    t_end: float  # recording time of the last kept row [s]
-    tick_s: float  # the tick used to detect time gaps [s]
+    runs: int  # runs of complete rows found (episodes and short runs)
+    episodes: tuple[Episode, ...]
+    runs_short: int  # runs shorter than min_episode_s, left out
+    rows_short: int  # the rows of those runs
+    ticks_absent: int  # tick indices missing between consecutive rows
+    tick_s: float  # the tick of the grid [s]
+    min_episode_s: float
     stream: ReadReport  # what reading the tick stream found (torn tail, corrupt chunks)
 
     @property
@@ -68,15 +118,78 @@ class ExportReport:
         """Rows of the tick stream not in the demonstration."""
         return self.rows_total - self.rows_kept
 
-    def __str__(self) -> str:
-        text = (f"kept {self.rows_kept} of {self.rows_total} tick rows "
-                f"(t {self.t_start:.3f}..{self.t_end:.3f} s)")
-        if self.rows_dropped:
-            text += (f"; dropped {self.rows_dropped}: {self.rows_incomplete} incomplete, the "
-                     f"rest in {self.runs - 1} other runs")
+    @property
+    def seconds_kept(self) -> float:
+        """The experience the demonstration holds: rows kept × tick [s]."""
+        return sum(e.seconds for e in self.episodes)
+
+    @property
+    def first_row(self) -> int:
+        """Position in the tick stream of the first kept row."""
+        return self.episodes[0].first_row
+
+    @property
+    def t_start(self) -> float:
+        """Scheduled session time of the first kept row [s]."""
+        return self.episodes[0].t_start
+
+    @property
+    def t_end(self) -> float:
+        """Scheduled session time of the last kept row [s]."""
+        last = self.episodes[-1]
+        return last.t_start + (last.rows - 1) * self.tick_s
+
+    def left_out(self) -> str:
+        """What was left out and why, or "" when nothing was."""
+        parts = []
+        if self.rows_incomplete:
+            parts.append(f"{self.rows_incomplete} incomplete")
+        if self.rows_short:
+            parts.append(f"{self.rows_short} in {_plural(self.runs_short, 'run')} shorter "
+                         f"than {self.min_episode_s:g} s")
+        text = f"left out {self.rows_dropped}: {', '.join(parts)}" if parts else ""
+        if self.ticks_absent:
+            text += ("; " if text else "") + (
+                f"{_plural(self.ticks_absent, 'tick')} absent (index gaps: skipped ticks, "
+                f"rows the recorder dropped or damaged chunks)")
         if not self.stream.ok:
-            text += f"; {self.stream.describe()}"
+            text += ("; " if text else "") + self.stream.describe()
         return text
+
+    def __str__(self) -> str:
+        shown = [f"from tick {e.first_index}: {e.rows} rows, {e.seconds:.1f} s"
+                 for e in self.episodes[:_SHOWN_EPISODES]]
+        more = len(self.episodes) - len(shown)
+        if more:
+            shown.append(f"and {more} more")
+        text = (f"kept {self.rows_kept} of {self.rows_total} tick rows "
+                f"({self.seconds_kept:.1f} s) in {_plural(len(self.episodes), 'episode')} "
+                f"({'; '.join(shown)})")
+        rest = self.left_out()
+        return f"{text}; {rest}" if rest else text
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready: what was used, then what was left out, by reason."""
+        s = self.stream
+        torn = s.damage[-1] if s.torn_tail else None
+        return {
+            "rows": self.rows_kept, "rows_total": self.rows_total,
+            "seconds": self.seconds_kept, "episodes": len(self.episodes),
+            "episode_list": [e.as_dict() for e in self.episodes],
+            "tick_s": self.tick_s, "min_episode_s": self.min_episode_s,
+            "left_out": {
+                "rows": self.rows_dropped, "incomplete_rows": self.rows_incomplete,
+                "short_runs": self.runs_short, "short_run_rows": self.rows_short,
+                "ticks_absent": self.ticks_absent,
+                "corrupt_chunks": [{"offset": c.offset, "bytes": c.length, "reason": c.reason}
+                                   for c in s.corrupt],
+                "torn_tail": None if torn is None else {"offset": torn.offset,
+                                                        "bytes": torn.length,
+                                                        "reason": torn.reason},
+                "stream_missing": s.missing,
+            },
+            "summary": str(self),
+        }
 
 
 def demonstration_checks(cfg: Config, joints: Sequence[str]
@@ -88,27 +201,7 @@ def demonstration_checks(cfg: Config, joints: Sequence[str]
     return limits, {"elbow": cfg.velocity_bound("elbow")}
 
 
-def _runs(good: np.ndarray, t: np.ndarray, tick_s: float | None) -> tuple[list[tuple[int, int]],
-                                                                          float]:
-    """Contiguous [start, stop) runs of complete rows, and the tick used for gaps."""
-    idx = np.flatnonzero(good)
-    if idx.size == 0:
-        return [], math.nan if tick_s is None else tick_s
-    adjacent = np.diff(idx) == 1
-    dt = np.diff(t[idx])
-    if tick_s is None:
-        steps = dt[adjacent & (dt > 0)]
-        tick_s = float(np.median(steps)) if steps.size else math.nan
-    lo, hi = TICK_TOLERANCE
-    slack = 1e-9 * tick_s if math.isfinite(tick_s) else 0.0
-    ok = adjacent & (dt > 0)
-    if math.isfinite(tick_s):
-        ok &= (dt >= lo * tick_s - slack) & (dt <= hi * tick_s + slack)
-    breaks = np.flatnonzero(~ok) + 1  # positions in idx where a new run starts
-    starts = np.concatenate([[0], breaks])
-    stops = np.concatenate([breaks, [idx.size]])
-    return [(int(idx[a]), int(idx[b - 1]) + 1) for a, b in zip(starts, stops, strict=True)], \
-        tick_s
+# -- reading ------------------------------------------------------------------------------------
 
 
 def _read_ticks(d: Path) -> tuple[np.ndarray, ReadReport]:
@@ -136,6 +229,126 @@ def _columns(d: Path, rows: np.ndarray, needed: Sequence[str]) -> dict[str, np.n
     return {n: np.asarray(rows[n], dtype=np.float64) for n in needed}
 
 
+# -- the tick grid ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Grid:
+    """Each row's tick index and scheduled time, and the tick."""
+
+    index: np.ndarray  # (N,) int64
+    sched: np.ndarray  # (N,) float64 [s]
+    tick_s: float
+
+
+def _recorded_tick(time: np.ndarray, index: np.ndarray | None) -> float:
+    """The median positive step of ``time`` between rows one tick apart (NaN if none)."""
+    steps = np.diff(time)
+    if index is not None:
+        steps = steps[np.diff(index) == 1]
+    steps = steps[np.isfinite(steps) & (steps > 0)]
+    return float(np.median(steps)) if steps.size else math.nan
+
+
+def _grid(d: Path, rows: np.ndarray, cols: Mapping[str, np.ndarray],
+          tick_s: float | None) -> _Grid:
+    """The tick grid of the stream; a recording made at another tick than ``tick_s`` is an
+    error."""
+    has_sched = SCHED_COLUMN in cols
+    time = cols[SCHED_COLUMN] if has_sched else cols["t"]
+    index = (np.asarray(rows["index"], dtype=np.int64) if "index" in (rows.dtype.names or ())
+             else None)
+    recorded = _recorded_tick(time, index)
+    if tick_s is not None and math.isfinite(recorded):
+        lo, hi = TICK_TOLERANCE
+        if not lo * tick_s <= recorded <= hi * tick_s:
+            source = SCHED_COLUMN if has_sched else "t"
+            raise RecordingError(f"{d}: stream {TICK_STREAM!r} was recorded at a tick of "
+                                 f"{recorded:.6g} s (median step of {source!r}), not the "
+                                 f"configured {tick_s:g} s (daemon.tick_s)")
+    tick = recorded if tick_s is None else tick_s
+    if not math.isfinite(tick):  # fewer than two rows one tick apart: every run is one row
+        return _Grid(np.arange(len(rows), dtype=np.int64) * 2, time, math.nan)
+    t = cols["t"]
+    finite = np.flatnonzero(np.isfinite(t))
+    t_first = float(t[finite[0]]) if finite.size else 0.0
+    if index is None:  # no index column: t on the grid (jitter under half a tick rounds away)
+        index = np.rint(np.nan_to_num((t - t_first) / tick, nan=-1.0)).astype(np.int64)
+    if not has_sched:  # no t_sched column: index × tick, from the first row's time
+        k0 = int(index[finite[0]]) if finite.size else 0
+        time = t_first + (index - k0) * tick
+    return _Grid(index, time, tick)
+
+
+def _runs(good: np.ndarray, index: np.ndarray) -> list[tuple[int, int]]:
+    """[start, stop) runs of complete rows whose tick index steps by exactly 1."""
+    pos = np.flatnonzero(good)
+    if pos.size == 0:
+        return []
+    joined = (np.diff(pos) == 1) & (np.diff(index[pos]) == 1)
+    breaks = np.flatnonzero(~joined) + 1  # positions in pos where a new run starts
+    starts = np.concatenate([[0], breaks])
+    stops = np.concatenate([breaks, [pos.size]])
+    return [(int(pos[a]), int(pos[b - 1]) + 1) for a, b in zip(starts, stops, strict=True)]
+
+
+def _ticks_absent(index: np.ndarray) -> int:
+    """Tick indices skipped between consecutive rows."""
+    steps = np.diff(index)
+    return int(np.sum(steps[steps > 1] - 1))
+
+
+def _is_episode(rows: int, tick_s: float, min_episode_s: float) -> bool:
+    # rows × tick computed in floats lands a rounding error either side of the minimum
+    return rows >= 2 and rows * tick_s >= min_episode_s - 1e-9 * tick_s
+
+
+# -- the demonstration --------------------------------------------------------------------------
+
+
+def _no_episode(d: Path, runs: list[tuple[int, int]], good: np.ndarray, needed: Sequence[str],
+                grid: _Grid, min_episode_s: float) -> RecordingError:
+    """The error when no run is long enough, naming the longest run and the minimum."""
+    longest = max(runs, key=lambda r: r[1] - r[0]) if runs else (0, 0)
+    rows = longest[1] - longest[0]
+    if rows < 2:
+        return RecordingError(
+            f"{d}: stream {TICK_STREAM!r} has fewer than 2 consecutive complete rows "
+            f"({int(good.sum())} of {good.size} rows have every value of "
+            f"{', '.join(needed)} finite)")
+    return RecordingError(
+        f"{d}: stream {TICK_STREAM!r}: no run of complete rows is an episode of at least "
+        f"{min_episode_s:g} s (training.min_episode_s); the longest is {rows * grid.tick_s:.3f} s "
+        f"({rows} rows from tick index {int(grid.index[longest[0]])})")
+
+
+def _concatenate(cols: Mapping[str, np.ndarray], joints: Sequence[str],
+                 episodes: Sequence[tuple[int, int]], tick_s: float, source: str
+                 ) -> tuple[Demonstration, np.ndarray]:
+    """The episodes' rows one after another, ``t`` on the tick grid; and each row's position
+    in the stream."""
+    pos = np.concatenate([np.arange(a, b) for a, b in episodes])
+    kept = {n: v[pos] for n, v in cols.items()}
+    demo = Demonstration(
+        np.arange(pos.size) * tick_s, kept["emg_diff"], kept["elbow"], kept["elbow_vel"],
+        {j: kept[f"target_{j}"] for j in joints}, {j: kept[f"pos_{j}"] for j in joints},
+        source=source)
+    return demo, pos
+
+
+def _check_ranges(d: Path, demo: Demonstration, t: np.ndarray,
+                  limits: Mapping[str, tuple[float, float]] | None,
+                  velocity_bounds: Mapping[str, float] | None) -> None:
+    """A kept row outside the configuration's ranges is an error naming its recorded ``t``
+    (``t``: the kept rows' recorded times)."""
+    problem = check_demonstration(demo, limits, velocity_bounds)
+    if problem is not None:
+        column, i, text = problem
+        column = f"pos_{column}" if column in demo.joints else column  # the recording's name
+        raise RecordingError(f"{d}: stream {TICK_STREAM!r} column {column!r} at t = "
+                             f"{float(t[i])!r} s: {text}")
+
+
 def demonstration_from_recording(
     directory: str | os.PathLike[str],
     joints: Sequence[str],
@@ -143,15 +356,18 @@ def demonstration_from_recording(
     tick_s: float | None = None,
     limits: Mapping[str, tuple[float, float]] | None = None,
     velocity_bounds: Mapping[str, float] | None = None,
+    min_episode_s: float = MIN_EPISODE_S,
 ) -> tuple[Demonstration, ExportReport]:
-    """The demonstration table of the recording in ``directory`` for the learned ``joints``.
+    """The demonstration table of the recording in ``directory`` for the learned ``joints``:
+    every episode (see the module docstring), concatenated.
 
-    ``tick_s``: the learning tick, for detecting time gaps (default: the median step of the
-    complete rows). ``limits`` (joint → (min, max) rad) and ``velocity_bounds`` (joint →
-    rad/s): the range checks of :func:`policy.demonstration.read_csv`; a kept row outside is
-    an error.
+    ``tick_s``: the learning tick (default: the recording's own). ``limits`` (joint → (min,
+    max) rad) and ``velocity_bounds`` (joint → rad/s): the range checks of
+    :func:`policy.demonstration.read_csv`; a kept row outside is an error. ``min_episode_s``:
+    the shortest run kept (``training.min_episode_s``).
     Raises :class:`RecordingError` (naming the directory) when there is no ``tick`` stream, a
-    needed column is missing (named) or fewer than two complete rows follow one another.
+    needed column is missing (named), the recording's tick is not ``tick_s``, or no run is
+    an episode (naming the longest run and the minimum).
     """
     d = Path(directory)
     joints = [str(j) for j in joints]
@@ -159,37 +375,35 @@ def demonstration_from_recording(
         raise RecordingError(f"{d}: no learned joints requested")
     if tick_s is not None and not (math.isfinite(tick_s) and tick_s > 0):
         raise ValueError(f"tick_s must be > 0, got {tick_s}")
-    rows, report = _read_ticks(d)
+    if not (math.isfinite(min_episode_s) and min_episode_s >= 0):
+        raise ValueError(f"min_episode_s must be >= 0, got {min_episode_s}")
+    rows, stream = _read_ticks(d)
     needed = [*BASE_COLUMNS, *(f"target_{j}" for j in joints), *(f"pos_{j}" for j in joints)]
+    if SCHED_COLUMN in (rows.dtype.names or ()):
+        needed.append(SCHED_COLUMN)
     cols = _columns(d, rows, needed)
     good = np.ones(len(rows), dtype=bool)
     for v in cols.values():
         good &= np.isfinite(v)
-    runs, tick_used = _runs(good, cols["t"], tick_s)
-    if not runs or max(b - a for a, b in runs) < 2:
-        raise RecordingError(f"{d}: stream {TICK_STREAM!r} has fewer than 2 consecutive complete "
-                             f"rows ({int(good.sum())} of {len(rows)} rows have every value of "
-                             f"{', '.join(needed)} finite)")
-    start, stop = max(runs, key=lambda r: r[1] - r[0])  # the first of equally long runs
-    kept = {n: v[start:stop] for n, v in cols.items()}
-    t = kept["t"]
-    demo = Demonstration(
-        t - t[0], kept["emg_diff"], kept["elbow"], kept["elbow_vel"],
-        {j: kept[f"target_{j}"] for j in joints}, {j: kept[f"pos_{j}"] for j in joints},
-        source=str(d))
-    problem = check_demonstration(demo, limits, velocity_bounds)
-    if problem is not None:
-        column, i, text = problem
-        column = f"pos_{column}" if column in joints else column  # the recording's name
-        raise RecordingError(f"{d}: stream {TICK_STREAM!r} column {column!r} at t = "
-                             f"{float(t[i])!r} s: {text}")
-    out = ExportReport(
-        rows_total=len(rows), rows_kept=stop - start, rows_incomplete=int((~good).sum()),
-        runs=len(runs), first_row=start, t_start=float(t[0]), t_end=float(t[-1]),
-        tick_s=tick_used, stream=report)
-    if out.rows_dropped or not report.ok:
-        log.warning("export %s: %s", d, out)
-    return demo, out
+    grid = _grid(d, rows, cols, tick_s)
+    runs = _runs(good, grid.index)
+    kept = [r for r in runs if _is_episode(r[1] - r[0], grid.tick_s, min_episode_s)]
+    if not kept:
+        raise _no_episode(d, runs, good, needed, grid, min_episode_s)
+    demo, pos = _concatenate(cols, joints, kept, grid.tick_s, str(d))
+    _check_ranges(d, demo, cols["t"][pos], limits, velocity_bounds)
+    episodes = tuple(Episode(int(grid.index[a]), a, b - a, (b - a) * grid.tick_s,
+                             float(grid.sched[a])) for a, b in kept)
+    episode_runs = set(kept)
+    short = [b - a for a, b in runs if (a, b) not in episode_runs]
+    report = ExportReport(
+        rows_total=len(rows), rows_kept=len(demo), rows_incomplete=int((~good).sum()),
+        runs=len(runs), episodes=episodes, runs_short=len(short), rows_short=sum(short),
+        ticks_absent=_ticks_absent(grid.index[np.isfinite(cols["t"])]), tick_s=grid.tick_s,
+        min_episode_s=min_episode_s, stream=stream)
+    if report.left_out():
+        log.warning("export %s: %s", d, report)
+    return demo, report
 
 
 def export_csv(
@@ -200,10 +414,12 @@ def export_csv(
     tick_s: float | None = None,
     limits: Mapping[str, tuple[float, float]] | None = None,
     velocity_bounds: Mapping[str, float] | None = None,
+    min_episode_s: float = MIN_EPISODE_S,
 ) -> ExportReport:
     """Write the demonstration CSV of a recording atomically; returns the export report."""
     demo, report = demonstration_from_recording(directory, joints, tick_s=tick_s, limits=limits,
-                                                velocity_bounds=velocity_bounds)
+                                                velocity_bounds=velocity_bounds,
+                                                min_episode_s=min_episode_s)
     write_csv(demo, out_path)
     log.info("exported %d rows (%.1f s) of %s to %s", len(demo), demo.duration, directory,
              out_path)

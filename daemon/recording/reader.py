@@ -35,7 +35,7 @@ import logging
 import mmap
 import os
 import zlib
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -156,14 +156,13 @@ def _resync(src: Any, start: int, size: int) -> int | None:
         start = i + 1
 
 
-def _decode_chunks(buf: Any, dtype: np.dtype, report: ReadReport, start: int = 0
-                   ) -> np.ndarray:
-    """All rows of the valid chunks in ``buf`` (bytes or mmap) from offset ``start``; damage
-    goes in ``report``."""
+def _chunk_spans(buf: Any, dtype: np.dtype, report: ReadReport, start: int = 0
+                 ) -> Iterator[tuple[int, int]]:
+    """The payload span (start, end) of each valid chunk in ``buf`` (bytes or mmap) from
+    offset ``start``, in file order; damage goes in ``report``, finished at the end."""
     size = len(buf)
     report.bytes_total = size
     src = np.frombuffer(buf, dtype=np.uint8) if size else np.empty(0, np.uint8)
-    spans: list[tuple[int, int]] = []
     pos = start
     while pos < size:
         head = chunk_header_at(buf, pos, size)
@@ -180,10 +179,10 @@ def _decode_chunks(buf: Any, dtype: np.dtype, report: ReadReport, start: int = 0
             elif zlib.crc32(src[start:end]) != pcrc:
                 problem = "payload CRC mismatch"
             else:
-                spans.append((start, end))
                 report.chunks += 1
                 report.rows += rows
                 pos = end
+                yield start, end
                 continue
         # Scan from the next byte, not from the declared end: a torn write may have been
         # followed by good chunks that start inside the declared payload.
@@ -192,6 +191,15 @@ def _decode_chunks(buf: Any, dtype: np.dtype, report: ReadReport, start: int = 0
         report._skip(pos, end - pos, problem)
         pos = end
     report._finish()
+    del src
+
+
+def _decode_chunks(buf: Any, dtype: np.dtype, report: ReadReport, start: int = 0
+                   ) -> np.ndarray:
+    """All rows of the valid chunks in ``buf`` (bytes or mmap) from offset ``start``; damage
+    goes in ``report``."""
+    spans = list(_chunk_spans(buf, dtype, report, start))
+    src = np.frombuffer(buf, dtype=np.uint8) if len(buf) else np.empty(0, np.uint8)
     out = np.empty(report.rows, dtype)
     raw = out.view(np.uint8)
     k = 0
@@ -206,6 +214,14 @@ def _decode_file(buf: Any, path: Path, name: str, planned: np.dtype | RecordingE
                  report: ReadReport) -> np.ndarray:
     """A stream file's rows, laid out as its own header says (format 2) or, without a header,
     as the manifest says (``planned``: its dtype, or why the manifest could not give one)."""
+    dtype, start = _layout(buf, path, name, planned, report)
+    return _decode_chunks(buf, dtype, report, start)
+
+
+def _layout(buf: Any, path: Path, name: str, planned: np.dtype | RecordingError,
+            report: ReadReport) -> tuple[np.dtype, int]:
+    """The record dtype of a stream file and the offset of its first data chunk (see
+    :func:`_decode_file`); a damaged stream header is skipped as damage in ``report``."""
     size = len(buf)
     head = parse_stream_header(buf, size)
     if isinstance(head, tuple):
@@ -217,7 +233,7 @@ def _decode_file(buf: Any, path: Path, name: str, planned: np.dtype | RecordingE
             log.warning("recording: %s: the manifest's layout of stream %r differs from the "
                         "file's own header (stream %r); using the header", path, name,
                         schema["stream"])
-        return _decode_chunks(buf, dtype, report, start)
+        return dtype, start
     if isinstance(planned, RecordingError):
         if isinstance(head, str):
             raise RecordingError(f"{path}: damaged stream header ({head}), and {planned}")
@@ -227,7 +243,7 @@ def _decode_file(buf: Any, path: Path, name: str, planned: np.dtype | RecordingE
         nxt = _resync(buf, 1, size)
         start = size if nxt is None else nxt
         report._skip(0, start, f"damaged stream header: {head}")
-    return _decode_chunks(buf, planned, report, start)
+    return planned, start
 
 
 def _read_stream_file(path: Path, name: str, planned: np.dtype | RecordingError

@@ -1,7 +1,7 @@
 """What the commands share: exit codes, `UsageError` (exit 2) and the parser that raises it,
 the `--config` option and loading it, JSON output, option checks, logging set-up, and loading
-the configured devices or a demonstration (bad input raises `UsageError` naming the key or
-file).
+the configured devices or a demonstration with its report (bad input raises `UsageError`
+naming the key or file).
 
 Commands import this module, never `daemon.app.cli`: run as `python -m daemon.app.cli`, the
 entry point is `__main__`, and an exception class defined there would not be the one caught.
@@ -14,6 +14,7 @@ import json
 import logging
 import math
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
@@ -22,6 +23,7 @@ from daemon.config import Config, load
 if TYPE_CHECKING:
     from daemon.core.logs import BackgroundWriter
     from daemon.devices.registry import Devices
+    from daemon.recording.export import ExportReport
     from policy.demonstration import Demonstration
 
 log = logging.getLogger("bento_lfd")
@@ -92,27 +94,47 @@ def devices(cfg: Config, seed: int = 0) -> Devices:
         raise UsageError(str(exc)) from None
 
 
-def read_demonstration(path: str, cfg: Config) -> Demonstration:
-    """`DEMO`: a recording directory or a demonstration CSV, checked against `cfg`."""
+@dataclass(frozen=True)
+class CsvDemonstration:
+    """What a demonstration CSV gave: all its rows, one episode (the report a recording's
+    `ExportReport` gives, for a CSV)."""
+
+    rows: int
+    seconds: float  # rows × tick [s]
+
+    def __str__(self) -> str:
+        return f"{self.rows} rows ({self.seconds:.1f} s) in 1 episode, nothing left out"
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"rows": self.rows, "seconds": self.seconds, "episodes": 1}
+
+
+def read_demonstration(path: str, cfg: Config
+                       ) -> tuple[Demonstration, ExportReport | CsvDemonstration]:
+    """`DEMO`: a recording directory (every episode of at least training.min_episode_s) or a
+    demonstration CSV, checked against `cfg`; and what was used and left out (its `str` is
+    one line, its `as_dict()` JSON-ready)."""
     from daemon.recording.export import demonstration_checks
     from policy.demonstration import DemonstrationError, read_csv
 
     p = Path(path)
     joints = list(cfg.policy.joints)
     limits, bounds = demonstration_checks(cfg, joints)
+    tick_s = cfg.daemon.tick_s
     if p.is_dir():
         from daemon.recording.export import demonstration_from_recording
         from daemon.recording.format import RecordingError
 
         try:
-            demo, report = demonstration_from_recording(p, joints, tick_s=cfg.daemon.tick_s,
-                                                        limits=limits, velocity_bounds=bounds)
+            demo, report = demonstration_from_recording(
+                p, joints, tick_s=tick_s, limits=limits, velocity_bounds=bounds,
+                min_episode_s=cfg.training.min_episode_s)
         except RecordingError as exc:
             raise UsageError(str(exc)) from None
         log.info("%s: %s", p, report)
-        return demo
+        return demo, report
     try:
-        return read_csv(p, joints=joints, limits=limits, tick_s=cfg.daemon.tick_s,
-                        velocity_bounds=bounds)
+        demo = read_csv(p, joints=joints, limits=limits, tick_s=tick_s, velocity_bounds=bounds)
     except DemonstrationError as exc:
         raise UsageError(str(exc)) from None
+    return demo, CsvDemonstration(len(demo), len(demo) * tick_s)

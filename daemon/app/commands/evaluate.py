@@ -4,6 +4,7 @@ weights, beside the reactive baseline; `--plot` draws the trajectories."""
 from __future__ import annotations
 
 import argparse
+import sys
 from typing import TYPE_CHECKING, Any
 
 from daemon.app.commands.common import (
@@ -22,7 +23,8 @@ if TYPE_CHECKING:
 def add_parser(subparsers: Any) -> None:
     s = subparsers.add_parser("evaluate",
                               help="replay a held-out demonstration with learned weights")
-    s.add_argument("demo", metavar="DEMO", help="demonstration CSV")
+    s.add_argument("demo", metavar="DEMO", help="demonstration CSV or recording directory "
+                   "(every episode of at least training.min_episode_s)")
     s.add_argument("--weights", metavar="WEIGHTS", required=True)
     add_config_arg(s)
     s.add_argument("--json", action="store_true")
@@ -37,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     from policy.weights import WeightsError
 
     cfg = config(args)
-    demo = read_demonstration(args.demo, cfg)
+    demo, used = read_demonstration(args.demo, cfg)
     setup = learners.setup_from_config(cfg)
     try:
         bank, _meta = learners.load(args.weights, setup)
@@ -54,9 +56,12 @@ def run(args: argparse.Namespace) -> int:
             plot_trajectories(ev, args.plot)
         except PlotUnavailable as exc:
             raise UsageError(str(exc)) from None
-    if args.json:
+    line = f"demonstration {args.demo}: {used}"
+    if args.json:  # stdout holds exactly the per-joint mapping (a contract)
+        print(line, file=sys.stderr)
         print_json(ev.as_json())
     else:
+        print(line)
         _print_tables(ev)
         if args.plot:
             print(f"trajectories plotted to {args.plot}")

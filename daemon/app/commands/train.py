@@ -23,7 +23,8 @@ if TYPE_CHECKING:
 
 def add_parser(subparsers: Any) -> None:
     s = subparsers.add_parser("train", help="Phase II: learn from a demonstration")
-    s.add_argument("demo", metavar="DEMO", help="demonstration CSV")
+    s.add_argument("demo", metavar="DEMO", help="demonstration CSV or recording directory "
+                   "(every episode of at least training.min_episode_s)")
     s.add_argument("--out", metavar="WEIGHTS", required=True)
     add_config_arg(s)
     s.add_argument("--minutes", type=float, default=None,
@@ -42,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
     minutes = training_minutes(args, cfg)
     seed = cfg.training.seed if args.seed is None else args.seed
     require_seed(seed)
-    demo = read_demonstration(args.demo, cfg)
+    demo, used = read_demonstration(args.demo, cfg)
     setup = learners.setup_from_config(cfg)
     warm_up()
     bank = setup.new_bank()
@@ -55,7 +56,8 @@ def run(args: argparse.Namespace) -> int:
              for w in range(result.curve.shape[0])]
     summary = {"ticks": result.ticks, "seconds": result.seconds,
                "wall_s": result.wall_s, "realtime_factor": result.realtime_factor,
-               "seed": seed, "minutes": minutes, "demonstration": str(args.demo),
+               "seed": seed, "minutes": minutes,
+               "demonstration": {"path": str(args.demo), **used.as_dict()},
                "demonstration_rows": len(demo.t), "curve": curve}
     try:
         learners.save(args.out, setup, bank, summary)
@@ -65,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print_json({**summary, "weights": str(args.out)})
     else:
+        print(f"demonstration {args.demo}: {used}")
         _print_summary(minutes, result, setup.joints, curve, args.out)
     return EXIT_OK
 

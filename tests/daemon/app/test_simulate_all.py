@@ -107,3 +107,17 @@ def test_a_negative_seed_is_a_usage_error(tmp_path: Path) -> None:
     r = subprocess.run([BIN, "simulate", "all", "--seed", "-1"], env=_env(),
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "--seed" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_the_module_entry_point_reports_a_bad_configuration(tmp_path: Path) -> None:
+    """`python -m daemon.app.simulate_all` (what `bento-lfd demo` starts) exits 2 on a bad
+    configuration, naming the key and the file."""
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[arm]\nbaud = -5\n")
+    out = tmp_path / "sim.toml"
+    r = subprocess.run([sys.executable, "-m", "daemon.app.simulate_all", "--config", str(bad),
+                        "--config-out", str(out), "--follow-cues"], env=_env(),
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert "arm.baud" in r.stderr and "bad.toml" in r.stderr and "Traceback" not in r.stderr
+    assert not out.exists()

@@ -58,6 +58,10 @@ class Notify:
         time.sleep(0.1)  # the reader thread takes whatever is still queued
 
 
+# These runs last seconds: an episode of 1 s is enough to export and train on.
+SHORT_EPISODES = "[training]\nmin_episode_s = 1.0\n"
+
+
 def start(tmp_path: Path, *args: str, extra: str = "") -> tuple[subprocess.Popen, Notify, Path]:
     state = tmp_path / "state"
     cfg = tmp_path / "c.toml"
@@ -110,7 +114,8 @@ def test_sigterm_stops_cleanly_and_saves_learned_weights(tmp_path: Path) -> None
 
 def test_recording_survives_sigkill(tmp_path: Path) -> None:
     rec = tmp_path / "rec"
-    proc, notify, _ = start(tmp_path, "--mode", "record", "--record", str(rec))
+    proc, notify, cfg = start(tmp_path, "--mode", "record", "--record", str(rec),
+                              extra=SHORT_EPISODES)
     try:
         notify.wait_for("READY=1")
         time.sleep(2.0)
@@ -130,8 +135,8 @@ def test_recording_survives_sigkill(tmp_path: Path) -> None:
         assert not report.corrupt  # at most a torn tail
     # A killed recording still exports to a demonstration.
     out = tmp_path / "demo.csv"
-    r = subprocess.run([BIN, "export", str(rec), "--out", str(out)], capture_output=True,
-                       text=True, timeout=60)
+    r = subprocess.run([BIN, "export", str(rec), "--out", str(out), "--config", str(cfg)],
+                       capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert out.read_text().startswith("t,emg_diff,elbow,elbow_vel")
 
@@ -189,15 +194,16 @@ def test_status_without_a_daemon_is_a_clear_error(tmp_path: Path) -> None:
 @pytest.mark.parametrize("what", ["train", "evaluate"])
 def test_train_and_evaluate_accept_a_recording_directory(tmp_path: Path, what: str) -> None:
     rec = tmp_path / "rec"
-    proc, _, _ = start(tmp_path, "--mode", "record", "--record", str(rec), "--duration", "3")
+    proc, _, cfg = start(tmp_path, "--mode", "record", "--record", str(rec), "--duration", "3",
+                         extra=SHORT_EPISODES)
     proc.communicate(timeout=60)
     assert proc.returncode == 0
     w = tmp_path / "w.npz"
-    r = subprocess.run([BIN, "train", str(rec), "--out", str(w), "--minutes", "1"],
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run([BIN, "train", str(rec), "--out", str(w), "--minutes", "1", "--config",
+                        str(cfg)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     if what == "evaluate":
-        r = subprocess.run([BIN, "evaluate", str(rec), "--weights", str(w), "--json"],
-                           capture_output=True, text=True, timeout=120)
+        r = subprocess.run([BIN, "evaluate", str(rec), "--weights", str(w), "--json",
+                            "--config", str(cfg)], capture_output=True, text=True, timeout=120)
         assert r.returncode == 0, r.stderr
         assert set(json.loads(r.stdout)) == {"wrist_flex", "wrist_rot", "hand"}

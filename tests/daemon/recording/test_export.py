@@ -16,6 +16,8 @@ from policy.demonstration import read_csv
 
 JOINTS = ("wrist_flex", "hand")
 TICK = 0.04
+#: These tables last a few seconds: every run of at least two rows is an episode.
+ANY = {"min_episode_s": 0.0}
 
 
 def _fields(joints: tuple[str, ...] = JOINTS) -> list[tuple[str, str]]:
@@ -47,7 +49,7 @@ def _record(d: Path, cols: dict[str, np.ndarray], fields: list[tuple[str, str]] 
 
 def test_complete_recording_round_trips(tmp_path: Path) -> None:
     cols = _table(50)
-    demo, rep = demonstration_from_recording(_record(tmp_path / "r", cols), JOINTS)
+    demo, rep = demonstration_from_recording(_record(tmp_path / "r", cols), JOINTS, **ANY)
     assert len(demo) == 50 and demo.joints == JOINTS
     np.testing.assert_allclose(demo.t, cols["t"] - 3.0)
     assert demo.t[0] == 0.0
@@ -58,45 +60,60 @@ def test_complete_recording_round_trips(tmp_path: Path) -> None:
     assert rep.tick_s == pytest.approx(TICK) and rep.t_start == 3.0 and rep.stream.ok
 
 
-def test_longest_complete_run_is_kept_and_drops_reported(tmp_path: Path,
-                                                        caplog: pytest.LogCaptureFixture) -> None:
+def test_every_complete_run_is_an_episode_and_drops_are_reported(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     cols = _table(100)
     cols["target_wrist_flex"][:5] = np.nan  # glove not ready yet
     cols["target_hand"][40] = np.nan  # one tick without a target: breaks the run
     cols["elbow_vel"][90] = np.inf  # a non-finite required value
     d = _record(tmp_path / "r", cols)
     with caplog.at_level(logging.WARNING, logger="daemon.recording.export"):
-        demo, rep = demonstration_from_recording(d, JOINTS)
-    # Runs: 5..39 (35 rows), 41..89 (49 rows), 91..99 (9 rows).
-    assert (rep.first_row, rep.rows_kept, rep.runs) == (41, 49, 3)
-    assert (rep.rows_incomplete, rep.rows_dropped) == (7, 51)
-    np.testing.assert_allclose(demo.t, np.arange(49) * TICK, atol=1e-12)
-    np.testing.assert_array_equal(demo.targets["wrist_flex"], cols["target_wrist_flex"][41:90])
-    assert rep.t_start == pytest.approx(3.0 + 41 * TICK)
-    assert "dropped 51: 7 incomplete, the rest in 2 other runs" in caplog.text
-    assert str(rep).startswith("kept 49 of 100 tick rows")
+        demo, rep = demonstration_from_recording(d, JOINTS, **ANY)
+    # Runs: 5..39 (35 rows), 41..89 (49 rows), 91..99 (9 rows): all three are episodes.
+    assert (rep.first_row, rep.rows_kept, rep.runs) == (5, 93, 3)
+    assert [(e.first_row, e.rows) for e in rep.episodes] == [(5, 35), (41, 49), (91, 9)]
+    assert (rep.rows_incomplete, rep.rows_dropped, rep.rows_short) == (7, 7, 0)
+    np.testing.assert_allclose(demo.t, np.arange(93) * TICK, atol=1e-12)
+    kept = np.r_[5:40, 41:90, 91:100]
+    np.testing.assert_array_equal(demo.targets["wrist_flex"], cols["target_wrist_flex"][kept])
+    assert rep.t_start == pytest.approx(3.0 + 5 * TICK)
+    assert rep.seconds_kept == pytest.approx(93 * TICK)
+    assert "left out 7: 7 incomplete" in caplog.text
+    assert str(rep).startswith("kept 93 of 100 tick rows (3.7 s) in 3 episodes")
+    # A minimum of 1 s (25 rows) leaves the 9-row run out, and names it.
+    demo, rep = demonstration_from_recording(d, JOINTS, min_episode_s=1.0)
+    assert [(e.first_row, e.rows) for e in rep.episodes] == [(5, 35), (41, 49)]
+    assert (rep.rows_kept, rep.runs_short, rep.rows_short) == (84, 1, 9)
+    assert "left out 16: 7 incomplete, 9 in 1 run shorter than 1 s" in str(rep)
     # Asking for fewer joints ignores the others' gaps.
-    demo, rep = demonstration_from_recording(d, ["wrist_flex"])
-    assert (rep.first_row, rep.rows_kept) == (5, 85) and demo.joints == ("wrist_flex",)
+    demo, rep = demonstration_from_recording(d, ["wrist_flex"], **ANY)
+    assert (rep.first_row, rep.rows_kept) == (5, 94) and demo.joints == ("wrist_flex",)
+    assert [e.rows for e in rep.episodes] == [85, 9]
 
 
 def test_time_gaps_break_contiguity(tmp_path: Path) -> None:
+    """A recording without an ``index`` column: its index is ``t`` on the tick grid."""
     cols = _table(100)
     keep = np.ones(100, dtype=bool)
     keep[30:33] = False  # three skipped ticks (or rows the recorder dropped)
     cols = {n: v[keep] for n, v in cols.items()}
     d = _record(tmp_path / "r", cols)
-    _, rep = demonstration_from_recording(d, JOINTS)
-    assert (rep.first_row, rep.rows_kept, rep.runs, rep.rows_incomplete) == (30, 67, 2, 0)
-    _, rep = demonstration_from_recording(d, JOINTS, tick_s=TICK)
-    assert (rep.first_row, rep.rows_kept) == (30, 67)
+    _, rep = demonstration_from_recording(d, JOINTS, **ANY)
+    assert [(e.first_row, e.rows) for e in rep.episodes] == [(0, 30), (30, 67)]
+    assert (rep.rows_kept, rep.runs, rep.rows_incomplete, rep.ticks_absent) == (97, 2, 0, 3)
+    assert [e.first_index for e in rep.episodes] == [0, 33]
+    _, rep = demonstration_from_recording(d, JOINTS, tick_s=TICK, **ANY)
+    assert [(e.first_row, e.rows) for e in rep.episodes] == [(0, 30), (30, 67)]
     # A repeated or backwards time stamp breaks a run too (and so does the long step after).
     cols["t"][10] = cols["t"][9]  # runs 0..9, 10, 11..29, 30..96
-    _, rep = demonstration_from_recording(_record(tmp_path / "r2", cols), JOINTS)
-    assert (rep.first_row, rep.rows_kept, rep.runs) == (30, 67, 4)
+    _, rep = demonstration_from_recording(_record(tmp_path / "r2", cols), JOINTS, **ANY)
+    assert [(e.first_row, e.rows) for e in rep.episodes] == [(0, 10), (11, 19), (30, 67)]
+    assert (rep.runs, rep.runs_short, rep.rows_short) == (4, 1, 1)  # a one-row run is no episode
     cols["t"][50] = cols["t"][49] - 0.01  # ..., 30..49, 50, 51..96
-    _, rep = demonstration_from_recording(_record(tmp_path / "r3", cols), JOINTS)
-    assert (rep.first_row, rep.rows_kept, rep.runs) == (51, 46, 6)
+    _, rep = demonstration_from_recording(_record(tmp_path / "r3", cols), JOINTS, **ANY)
+    assert [(e.first_row, e.rows) for e in rep.episodes] == [(0, 10), (11, 19), (30, 20),
+                                                             (51, 46)]
+    assert rep.runs == 6
 
 
 def test_export_csv_reads_back_with_the_contract_reader(tmp_path: Path) -> None:
@@ -104,7 +121,7 @@ def test_export_csv_reads_back_with_the_contract_reader(tmp_path: Path) -> None:
     cols["target_hand"][:3] = np.nan
     d = _record(tmp_path / "r", cols)
     out = tmp_path / "demo.csv"
-    rep = export_csv(d, out, JOINTS, tick_s=TICK, limits={"hand": (2.958, 4.295)})
+    rep = export_csv(d, out, JOINTS, tick_s=TICK, limits={"hand": (2.958, 4.295)}, **ANY)
     assert rep.rows_kept == 57
     demo = read_csv(out, joints=list(JOINTS), tick_s=TICK,
                     limits={"wrist_flex": (1.212, 5.105), "hand": (2.958, 4.295)})
@@ -121,34 +138,34 @@ def test_torn_tail_is_tolerated(tmp_path: Path) -> None:
     path = d / "tick.bin"
     path.write_bytes(path.read_bytes()[:-7])  # one chunk, torn: nothing survives
     with pytest.raises(RecordingError, match="fewer than 2"):
-        demonstration_from_recording(d, JOINTS)
+        demonstration_from_recording(d, JOINTS, **ANY)
 
 
 def test_clear_errors(tmp_path: Path) -> None:
     with pytest.raises(RecordingError, match="not found"):
-        demonstration_from_recording(tmp_path / "missing", JOINTS)
+        demonstration_from_recording(tmp_path / "missing", JOINTS, **ANY)
     d = _record(tmp_path / "a", _table(10), name="ticks")
     with pytest.raises(RecordingError, match="no 'tick' stream"):
-        demonstration_from_recording(d, JOINTS)
+        demonstration_from_recording(d, JOINTS, **ANY)
     fields = [f for f in _fields() if f[0] != "pos_hand"]
     d = _record(tmp_path / "b", _table(10), fields=fields)
     with pytest.raises(RecordingError, match="lacks column 'pos_hand'"):
-        demonstration_from_recording(d, JOINTS)
+        demonstration_from_recording(d, JOINTS, **ANY)
     with pytest.raises(RecordingError, match="lacks column 'target_wrist_rot'"):
-        demonstration_from_recording(d, ["wrist_rot"])
+        demonstration_from_recording(d, ["wrist_rot"], **ANY)
     cols = _table(10)
     cols["target_hand"][::2] = np.nan  # never two complete rows in a row
     d = _record(tmp_path / "c", cols)
     with pytest.raises(RecordingError, match="fewer than 2 consecutive complete rows"):
-        demonstration_from_recording(d, JOINTS)
+        demonstration_from_recording(d, JOINTS, **ANY)
     cols = _table(10)
     cols["emg_diff"][4] = 1.5
     d = _record(tmp_path / "d", cols)
     with pytest.raises(RecordingError, match=r"'emg_diff' at t = 3\.16 s: value 1\.5 is outside"):
-        demonstration_from_recording(d, JOINTS)
+        demonstration_from_recording(d, JOINTS, **ANY)
     with pytest.raises(RecordingError, match=r"'target_hand' .* outside the joint limits"):
         demonstration_from_recording(_record(tmp_path / "e", _table(10)), JOINTS,
-                                     limits={"hand": (0.0, 3.4)})
+                                     limits={"hand": (0.0, 3.4)}, **ANY)
 
 
 @pytest.mark.parametrize("column, value, fragments", [
@@ -166,17 +183,18 @@ def test_measured_values_are_range_checked(tmp_path: Path, column: str, value: f
     cols = _table(10)
     d = _record(tmp_path / "ok", cols)
     demo, _ = demonstration_from_recording(d, JOINTS, limits=limits,
-                                           velocity_bounds={"elbow": 2.0})
+                                           velocity_bounds={"elbow": 2.0}, **ANY)
     assert len(demo) == 10
     cols[column][5] = value
     d = _record(tmp_path / "bad", cols)
     with pytest.raises(RecordingError) as info:
-        demonstration_from_recording(d, JOINTS, limits=limits, velocity_bounds={"elbow": 2.0})
+        demonstration_from_recording(d, JOINTS, limits=limits, velocity_bounds={"elbow": 2.0},
+                                     **ANY)
     msg = str(info.value)
     assert msg.startswith(f"{d}: stream 'tick' ")
     for f in fragments:
         assert f in msg, msg
-    assert len(demonstration_from_recording(d, JOINTS)[0]) == 10  # no bounds given: kept
+    assert len(demonstration_from_recording(d, JOINTS, **ANY)[0]) == 10  # no bounds given: kept
 
 
 def test_demonstration_checks_come_from_the_configuration() -> None:
@@ -243,7 +261,7 @@ def test_a_daemon_recording_without_its_manifest_reads_and_exports_the_same(
     assert original.ok and set(original.streams) == {"tick", "emg", "imu", "glove"}
     before = tmp_path / "before.csv"
     export_csv(rec, before, joints, tick_s=cfg.daemon.tick_s, limits=limits,
-               velocity_bounds=bounds)
+               velocity_bounds=bounds, **ANY)
     d = _copy(rec, tmp_path / "rec")
     manifest = d / "manifest.json"
     if damage == "deleted":
@@ -261,6 +279,6 @@ def test_a_daemon_recording_without_its_manifest_reads_and_exports_the_same(
     assert back.manifest["config"] == original.manifest["config"]
     after = tmp_path / "after.csv"
     rep = export_csv(d, after, joints, tick_s=cfg.daemon.tick_s, limits=limits,
-                     velocity_bounds=bounds)
+                     velocity_bounds=bounds, **ANY)
     assert after.read_bytes() == before.read_bytes() and rep.rows_kept >= 2
     assert "manifest.json" in caplog.text and "stream files' own headers" in caplog.text
