@@ -22,8 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from daemon.recording.format import MANIFEST, RecordingError, dtype_from_schema
-from daemon.recording.reader import ReadReport, _chunk_spans, _layout, _stream_path
+from daemon.recording.format import RecordingError
+from daemon.recording.reader import ReadReport, _chunk_spans, _layout, stream_plan
 
 __all__ = ["StreamChunks", "open_stream"]
 
@@ -108,15 +108,5 @@ def open_stream(directory: str | os.PathLike[str], manifest: Mapping[str, Any], 
     """Stream ``name`` of the recording in ``directory``, whose (resolved) manifest is
     ``manifest`` (:func:`daemon.recording.manifest.resolve_manifest`), for chunk-by-chunk
     reading; :class:`RecordingError` for an unknown stream or an unusable layout."""
-    d = Path(directory)
-    streams = manifest.get("streams", {})
-    if name not in streams:
-        raise RecordingError(f"{d}: no stream {name!r} (streams: "
-                             f"{', '.join(streams) or 'none'})")
-    entry = streams[name]
-    planned: np.dtype | RecordingError
-    try:
-        planned = dtype_from_schema(f"{d / MANIFEST}: stream {name!r}", entry)
-    except RecordingError as exc:  # the file's own header may still describe it
-        planned = exc
-    return StreamChunks(_stream_path(d, name, entry), name, planned)
+    path, planned = stream_plan(Path(directory), manifest, name)
+    return StreamChunks(path, name, planned)

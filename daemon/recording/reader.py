@@ -283,8 +283,10 @@ def _stream_path(d: Path, name: str, entry: Any) -> Path:
     return d / file
 
 
-def _read_one(d: Path, manifest: Mapping[str, Any], name: str
-              ) -> tuple[np.ndarray, ReadReport]:
+def stream_plan(d: Path, manifest: Mapping[str, Any], name: str
+                ) -> tuple[Path, np.dtype | RecordingError]:
+    """Stream ``name``'s file, and the row layout the manifest plans for it or why that
+    layout is unusable (the file's own header may still describe it)."""
     streams = manifest.get("streams", {})
     if name not in streams:
         raise RecordingError(f"{d}: no stream {name!r} (streams: "
@@ -293,9 +295,15 @@ def _read_one(d: Path, manifest: Mapping[str, Any], name: str
     planned: np.dtype | RecordingError
     try:
         planned = dtype_from_schema(f"{d / MANIFEST}: stream {name!r}", entry)
-    except RecordingError as exc:  # the file's own header may still describe it
+    except RecordingError as exc:
         planned = exc
-    arr, report = _read_stream_file(_stream_path(d, name, entry), name, planned)
+    return _stream_path(d, name, entry), planned
+
+
+def _read_one(d: Path, manifest: Mapping[str, Any], name: str
+              ) -> tuple[np.ndarray, ReadReport]:
+    path, planned = stream_plan(d, manifest, name)
+    arr, report = _read_stream_file(path, name, planned)
     if not report.ok:
         log.warning("recording: %s", report.describe())
     return arr, report
