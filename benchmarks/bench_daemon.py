@@ -3,6 +3,7 @@ with the 3 learners, on uvloop.
 
     python benchmarks/bench_daemon.py [--minutes 10] [--mode learn] [--loop uvloop|asyncio]
                                       [--devices inproc|wire] [--realtime-priority N]
+                                      [--learner online|replay]
 
 `--devices inproc` (default) uses the light in-process simulated devices, which generate
 the person's EMG, glove and arm physics on the daemon's own event loop. `--devices wire`
@@ -50,7 +51,7 @@ def _inproc(cfg: Config) -> Devices:
     return Devices(*fakes_from_config(cfg, person_for(cfg, 0)))
 
 
-def _start_wire(tmp: Path, base: Config) -> tuple[subprocess.Popen[bytes], Config]:
+def start_wire(tmp: Path, base: Config) -> tuple[subprocess.Popen[bytes], Config]:
     """`bento-lfd simulate all` in its own process; the configuration that points at it."""
     out = tmp / "sim.toml"
     proc = subprocess.Popen(
@@ -68,7 +69,8 @@ def _start_wire(tmp: Path, base: Config) -> tuple[subprocess.Popen[bytes], Confi
     sim = load(out)
     cfg = from_mapping({"daemon": {k: getattr(base.daemon, k) for k in
                                    ("state_dir", "event_loop", "realtime_priority",
-                                    "lock_memory")}}, base=sim)
+                                    "lock_memory")},
+                        "learning": {"learner": base.learning.learner}}, base=sim)
     return proc, cfg
 
 
@@ -118,6 +120,9 @@ def main() -> int:
     ap.add_argument("--realtime-priority", type=int, default=0, metavar="N",
                     help="SCHED_FIFO priority 1-99 with memory locked (0: normal scheduler)")
     ap.add_argument("--record", action="store_true", help="also record every stream")
+    ap.add_argument("--learner", default="online", choices=["online", "replay"],
+                    help="learn mode's learner: online (the tick updates the 3 learners, its "
+                    "heaviest work; the default here) or replay (the background learner)")
     args = ap.parse_args()
     print(describe())
     print(f"load average at the start: {os.getloadavg()[0]:.2f}")
@@ -125,10 +130,11 @@ def main() -> int:
         tmp = Path(tmp_name)
         cfg = from_mapping({"daemon": {"state_dir": str(tmp), "event_loop": args.loop,
                                        "realtime_priority": args.realtime_priority,
-                                       "lock_memory": args.realtime_priority > 0}})
+                                       "lock_memory": args.realtime_priority > 0},
+                            "learning": {"learner": args.learner}})
         proc = None
         if args.devices == "wire":
-            proc, cfg = _start_wire(tmp, cfg)
+            proc, cfg = start_wire(tmp, cfg)
             devices = build_devices(cfg)
         else:
             devices = _inproc(cfg)

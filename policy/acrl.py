@@ -11,7 +11,11 @@ binary tile-coded features x. Per step (accumulating traces decayed by gamma*lam
                                                           w_sigma += alpha_sigma delta e_sigma
 
 The actor steps are the paper's ("scaled" form: the compatible policy-gradient steps times
-sigma^2); `UPDATE_FORM` names it in every weights file.
+sigma^2); `UPDATE_FORM` names it in every weights file. That is the default update form,
+`AcrlParams.update = "paper"`. The option `update = "normalised"` (`policy.acrl_normalised`:
+a true-online critic, the actor's TD error over its running RMS, sigma bounded above) needs
+a third to half of the experience. Every kernel entry point below dispatches on the form (slot
+HP_FORM of the hyper-parameter vector); the paper's arithmetic is untouched by the option.
 
 Traces are decayed lazily, so a step costs O(m) whatever the number of non-zero traces
 (the paper's "millisecond updates" with room to spare). Every trace of a learner decays by the
@@ -38,22 +42,53 @@ from typing import Any
 import numba as nb
 import numpy as np
 
+from policy.acrl_layout import (
+    CUM,
+    D_LAST,
+    E_MU,
+    E_SIGMA,
+    E_V,
+    FORM_NORMALISED,
+    FORM_PAPER,
+    HP_AMU,
+    HP_ASIG,
+    HP_AV,
+    HP_CUT,
+    HP_FORM,
+    HP_GAMMA,
+    HP_GL,
+    MAX_LOG_SIGMA,
+    N_SCALARS,
+    RENORM_BELOW,
+    SCALE,
+    V_OLD_OK,
+    W_MU,
+    W_SIGMA,
+    V,
+    fold_trace,
+    sigma_of,
+)
+from policy.acrl_normalised import learn_normalised, policy_normalised, renormalise_normalised
+
 UPDATE_FORM = "scaled: mean step (a-mu), sigma step ((a-mu)^2 - sigma^2), accumulating traces"
-_MAX_LOG_SIGMA = 20.0  # keeps exp() finite if a learner diverges; never reached in practice
+NORMALISED_FORM = ("normalised: true-online TD(lambda) critic (dutch traces); actor steps (a-mu), "
+                   "((a-mu)^2 - sigma^2) on delta over its running RMS; sigma <= sigma_max")
+#: `AcrlParams.update` -> the form named in weights files. "paper" is Algorithm 1 as printed.
+UPDATE_FORMS = {"paper": UPDATE_FORM, "normalised": NORMALISED_FORM}
+_FORM_CODES = {"paper": FORM_PAPER, "normalised": FORM_NORMALISED}
 
 ARRAY_NAMES = ("v", "w_mu", "w_sigma")
-# Slots of the interleaved (L, memory, 8) learner array: one 64-byte line per entry.
-V, W_MU, W_SIGMA, E_V, E_MU, E_SIGMA, D_LAST = range(7)
-# Per-learner scalars (L, 2): trace scale S and running weight-step sum D.
-SCALE, CUM = 0, 1
-# Hyper-parameter vector handed to the kernels.
-HP_GAMMA, HP_GL, HP_AV, HP_AMU, HP_ASIG, HP_CUT, HP_LOGSC, HP_SMIN = range(8)
-_RENORM_BELOW = 1e-6
+# Kept under their old private names: the paper's kernels below use them.
+_MAX_LOG_SIGMA = MAX_LOG_SIGMA
+_RENORM_BELOW = RENORM_BELOW
 
 
 @dataclass(frozen=True)
 class AcrlParams:
-    """Step sizes here are absolute (already divided by the active feature count m)."""
+    """Step sizes here are absolute (already divided by the active feature count m).
+
+    `update` picks the update form: "paper" (Algorithm 1, the default) or "normalised"
+    (`policy.acrl_normalised`, which alone reads `td_rate` and `sigma_max`)."""
 
     gamma: float
     lambda_: float
@@ -63,6 +98,18 @@ class AcrlParams:
     sigma_c: float = 1.0
     sigma_min: float = 0.01
     trace_cutoff: float = 1e-8
+    update: str = "paper"
+    td_rate: float = 0.001
+    sigma_max: float = 2.0
+
+    def __post_init__(self) -> None:
+        if self.update not in UPDATE_FORMS:
+            raise ValueError(f"update form {self.update!r}: must be one of "
+                             f"{', '.join(map(repr, UPDATE_FORMS))}")
+        if self.update == "normalised" and not (0.0 < self.td_rate <= 1.0
+                                                and self.sigma_max >= self.sigma_min):
+            raise ValueError("normalised update: td_rate must be in (0, 1] and sigma_max at "
+                             f"least sigma_min, got {self.td_rate!r} and {self.sigma_max!r}")
 
     @classmethod
     def paper(cls, m: int = 51) -> AcrlParams:
@@ -71,27 +118,43 @@ class AcrlParams:
         return cls(0.96, 0.7, 0.1 / m, a_mu, 0.25 * a_mu)
 
     @classmethod
+    def normalised(cls, m: int = 51) -> AcrlParams:
+        """The normalised form with its measured defaults: alpha_v 0.5/m, alpha_mu 0.08/m."""
+        a_mu = 0.08 / m
+        return cls(0.96, 0.7, 0.5 / m, a_mu, 0.25 * a_mu, update="normalised")
+
+    @classmethod
     def from_scaled(cls, m: int, gamma: float, lambda_: float, alpha_v: float,
                     alpha_mu: float, alpha_sigma_ratio: float, sigma_c: float,
-                    sigma_min: float, trace_cutoff: float) -> AcrlParams:
+                    sigma_min: float, trace_cutoff: float, *, update: str = "paper",
+                    td_rate: float = 0.001, sigma_max: float = 2.0) -> AcrlParams:
         """From the configuration's form, where alpha_v and alpha_mu are multiples of 1/m."""
         a_mu = alpha_mu / m
         return cls(gamma, lambda_, alpha_v / m, a_mu, alpha_sigma_ratio * a_mu, sigma_c,
-                   sigma_min, trace_cutoff)
+                   sigma_min, trace_cutoff, update, td_rate, sigma_max)
+
+    @property
+    def form(self) -> str:
+        """The update form's description, as weights files record it."""
+        return UPDATE_FORMS[self.update]
 
     def vector(self) -> np.ndarray:
-        """The kernels' hyper-parameter vector (see the HP_* slots)."""
+        """The kernels' hyper-parameter vector (see the HP_* slots of `policy.acrl_layout`)."""
         return np.array([self.gamma, self.gamma * self.lambda_, self.alpha_v, self.alpha_mu,
                          self.alpha_sigma, self.trace_cutoff, math.log(self.sigma_c),
-                         self.sigma_min])
+                         self.sigma_min, _FORM_CODES[self.update], self.td_rate,
+                         self.sigma_max])
 
     def describe(self) -> dict[str, Any]:
-        return {
+        out: dict[str, Any] = {
             "gamma": self.gamma, "lambda": self.lambda_, "alpha_v": self.alpha_v,
             "alpha_mu": self.alpha_mu, "alpha_sigma": self.alpha_sigma,
             "sigma_c": self.sigma_c, "sigma_min": self.sigma_min,
-            "trace_cutoff": self.trace_cutoff, "update_form": UPDATE_FORM,
+            "trace_cutoff": self.trace_cutoff, "update_form": self.form,
         }
+        if self.update != "paper":  # the paper's files keep exactly the keys they always had
+            out.update(update=self.update, td_rate=self.td_rate, sigma_max=self.sigma_max)
+        return out
 
 
 class LearnerBank:
@@ -104,7 +167,7 @@ class LearnerBank:
         # One interleaved array so that a weight, its traces and its sync mark share a cache
         # line: the kernels touch them together.
         self.data = np.zeros((n_learners, memory, 8))
-        self.scal = np.zeros((n_learners, 2))
+        self.scal = np.zeros((n_learners, N_SCALARS))
         self.scal[:, SCALE] = 1.0
         self.live_idx = np.zeros((n_learners, memory), dtype=np.int64)
         self.live_n = np.zeros(n_learners, dtype=np.int64)
@@ -113,8 +176,9 @@ class LearnerBank:
     def sync(self, params: AcrlParams) -> None:
         """Bring every weight and trace up to date (before reading them as plain arrays)."""
         hp = params.vector()
+        renorm = renormalise if params.update == "paper" else renormalise_normalised
         for k in range(self.n_learners):
-            renormalise(k, self.data, self.scal, self.live_idx, self.live_n, self.live_flag, hp)
+            renorm(k, self.data, self.scal, self.live_idx, self.live_n, self.live_flag, hp)
 
     def arrays(self, params: AcrlParams) -> dict[str, np.ndarray]:
         """Contiguous copies of the learned weights (what a weights file holds)."""
@@ -137,8 +201,10 @@ class LearnerBank:
                                  f"{(self.n_learners, self.memory)}")
             self.data[:, :, slots[name]] = a
         self.data[:, :, E_V:] = 0.0
+        # New weights start a new learning run: no traces, and (normalised form) no V_old
+        # and no TD statistics.
+        self.scal[...] = 0.0
         self.scal[:, SCALE] = 1.0
-        self.scal[:, CUM] = 0.0
         self.live_n[...] = 0
         self.live_flag[...] = False
 
@@ -146,6 +212,7 @@ class LearnerBank:
         """Zero every trace, keeping the weights (a new episode, or after a mode switch)."""
         self.sync(params)
         self.data[:, :, E_V:] = 0.0
+        self.scal[:, V_OLD_OK] = 0.0  # the true-online critic's V_old went with the traces
         self.live_n[...] = 0
         self.live_flag[...] = False
 
@@ -203,6 +270,15 @@ def _sync(data: np.ndarray, k: int, j: int, cum: float, a_v: float, a_mu: float,
 @nb.njit(inline="always")
 def policy_one(data: np.ndarray, scal: np.ndarray, k: int, x: np.ndarray,
                hp: np.ndarray) -> tuple[float, float]:
+    """(mu, sigma) of learner k at features x, in the update form that hp names."""
+    if hp[HP_FORM] != FORM_PAPER:
+        return policy_normalised(data, scal, k, x, hp)
+    return _policy_paper(data, scal, k, x, hp)
+
+
+@nb.njit(inline="always")
+def _policy_paper(data: np.ndarray, scal: np.ndarray, k: int, x: np.ndarray,
+                  hp: np.ndarray) -> tuple[float, float]:
     cum = scal[k, CUM]
     a_v = hp[HP_AV]
     a_mu = hp[HP_AMU]
@@ -214,13 +290,7 @@ def policy_one(data: np.ndarray, scal: np.ndarray, k: int, x: np.ndarray,
         _sync(data, k, j, cum, a_v, a_mu, a_sig)
         mu += data[k, j, W_MU]
         s += data[k, j, W_SIGMA]
-    s += hp[HP_LOGSC]
-    if s > _MAX_LOG_SIGMA:
-        s = _MAX_LOG_SIGMA
-    sigma = math.exp(s)
-    if not (sigma >= hp[HP_SMIN]):
-        sigma = hp[HP_SMIN]
-    return mu, sigma
+    return mu, sigma_of(s, hp)
 
 
 @nb.njit(cache=True)
@@ -244,21 +314,12 @@ def renormalise(k: int, data: np.ndarray, scal: np.ndarray, live_idx: np.ndarray
     for q in range(live_n[k]):
         j = live_idx[k, q]
         _sync(data, k, j, cum, a_v, a_mu, a_sig)
-        a = data[k, j, E_V] * s
-        b = data[k, j, E_MU] * s
-        c = data[k, j, E_SIGMA] * s
         data[k, j, D_LAST] = 0.0
-        if abs(a) < cut and abs(b) < cut and abs(c) < cut:
-            data[k, j, E_V] = 0.0
-            data[k, j, E_MU] = 0.0
-            data[k, j, E_SIGMA] = 0.0
-            live_flag[k, j] = False
-        else:
-            data[k, j, E_V] = a
-            data[k, j, E_MU] = b
-            data[k, j, E_SIGMA] = c
+        if fold_trace(data, k, j, s, cut):
             live_idx[k, kept] = j
             kept += 1
+        else:
+            live_flag[k, j] = False
     live_n[k] = kept
     # Entries off the live list carry no trace, so their D_LAST may be reset freely.
     for j in range(data.shape[1]):
@@ -311,6 +372,28 @@ def learn_one(k: int, x_old: np.ndarray, x_new: np.ndarray, reward: float, actio
     return delta
 
 
+@nb.njit(inline="always")
+def learn_any(k: int, x_old: np.ndarray, x_new: np.ndarray, reward: float, action: float,
+              mu: float, sigma: float, data: np.ndarray, scal: np.ndarray,
+              live_idx: np.ndarray, live_n: np.ndarray, live_flag: np.ndarray,
+              hp: np.ndarray) -> float:
+    """Learner k's step in the update form that hp names; returns the TD error."""
+    if hp[HP_FORM] != FORM_PAPER:
+        return learn_normalised(k, x_old, x_new, reward, action, mu, sigma, data, scal,
+                                live_idx, live_n, live_flag, hp)
+    return learn_one(k, x_old, x_new, reward, action, mu, sigma, data, scal, live_idx,
+                     live_n, live_flag, hp)
+
+
+@nb.njit(inline="always")
+def skip_one(k: int, scal: np.ndarray, hp: np.ndarray) -> None:
+    """Learner k does not learn this tick: the chain of transitions breaks, so the
+    normalised form's V_old no longer belongs to the next update's state (the paper's form
+    keeps no such value)."""
+    if hp[HP_FORM] != FORM_PAPER:
+        scal[k, V_OLD_OK] = 0.0
+
+
 @nb.njit(cache=True)
 def learn_all(mask: np.ndarray, x_old: np.ndarray, x_new: np.ndarray, reward: np.ndarray,
               action: np.ndarray, mu: np.ndarray, sigma: np.ndarray, data: np.ndarray,
@@ -318,8 +401,9 @@ def learn_all(mask: np.ndarray, x_old: np.ndarray, x_new: np.ndarray, reward: np
               live_flag: np.ndarray, hp: np.ndarray, delta: np.ndarray) -> None:
     for k in range(x_old.shape[0]):
         if not mask[k]:
+            skip_one(k, scal, hp)
             continue
-        delta[k] = learn_one(k, x_old[k], x_new[k], reward[k], action[k], mu[k], sigma[k],
+        delta[k] = learn_any(k, x_old[k], x_new[k], reward[k], action[k], mu[k], sigma[k],
                              data, scal, live_idx, live_n, live_flag, hp)
 
 
@@ -333,8 +417,10 @@ def step_one(k: int, x_old: np.ndarray, x_new: np.ndarray, learn: bool, reward: 
     action held over it and the mean and sigma that action was drawn from; then the policy
     (mu, sigma) at x_new, from which the next action is drawn."""
     if learn:
-        learn_one(k, x_old, x_new, reward, action, mu, sigma, data, scal, live_idx, live_n,
+        learn_any(k, x_old, x_new, reward, action, mu, sigma, data, scal, live_idx, live_n,
                   live_flag, hp)
+    else:
+        skip_one(k, scal, hp)
     return policy_one(data, scal, k, x_new, hp)
 
 

@@ -2,7 +2,9 @@
 
 Not used by the controller. It is the readable statement of what the compiled kernels in
 `policy.acrl` and `policy.training` compute — dense traces, one joint at a time, numpy
-vector operations — and serves as their test oracle and as the benchmark's baseline.
+vector operations — and serves as their test oracle and as the benchmark's baseline. Both
+update forms are here: the paper's, and the normalised option (`policy.acrl_normalised`),
+written as van Seijen et al.'s true online TD(lambda) pseudo-code reads.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from policy.acrl import AcrlParams
+from policy.acrl_normalised import TD_RMS_FLOOR
 from policy.tiles import TileCoder
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
@@ -51,14 +54,37 @@ class ReferenceLearner:
         self.e_v = np.zeros(memory)
         self.e_mu = np.zeros(memory)
         self.e_sigma = np.zeros(memory)
+        # The normalised form's state: V_old (None: no previous transition) and the running
+        # second moment of delta with its bias-correction weight.
+        self.v_old: float | None = None
+        self.td_m2 = 0.0
+        self.td_w = 0.0
 
     def policy(self, x: np.ndarray) -> tuple[float, float]:
         mu = float(self.w_mu[x].sum())
         s = min(float(self.w_sigma[x].sum()) + math.log(self.p.sigma_c), 20.0)
-        return mu, max(math.exp(s), self.p.sigma_min)
+        sigma = max(math.exp(s), self.p.sigma_min)
+        if self.p.update == "normalised":
+            sigma = min(sigma, self.p.sigma_max)
+        return mu, sigma
+
+    def skip(self) -> None:
+        """A tick without learning: the next transition does not follow this one."""
+        self.v_old = None
+
+    def _decay_and_cut(self) -> None:
+        p = self.p
+        for e in (self.e_v, self.e_mu, self.e_sigma):
+            e *= p.gamma * p.lambda_
+        dead = ((np.abs(self.e_v) < p.trace_cutoff) & (np.abs(self.e_mu) < p.trace_cutoff)
+                & (np.abs(self.e_sigma) < p.trace_cutoff))
+        for e in (self.e_v, self.e_mu, self.e_sigma):
+            e[dead] = 0.0
 
     def update(self, x: np.ndarray, x_next: np.ndarray, r: float, a: float, mu: float,
                sigma: float) -> float:
+        if self.p.update == "normalised":
+            return self._update_normalised(x, x_next, r, a, mu, sigma)
         p = self.p
         gl = p.gamma * p.lambda_
         delta = r + p.gamma * self.v[x_next].sum() - self.v[x].sum()
@@ -74,6 +100,31 @@ class ReferenceLearner:
         self.v += p.alpha_v * delta * self.e_v
         self.w_mu += p.alpha_mu * delta * self.e_mu
         self.w_sigma += p.alpha_sigma * delta * self.e_sigma
+        return float(delta)
+
+    def _update_normalised(self, x: np.ndarray, x_next: np.ndarray, r: float, a: float,
+                           mu: float, sigma: float) -> float:
+        p = self.p
+        gl = p.gamma * p.lambda_
+        value = float(self.v[x].sum())
+        value_next = float(self.v[x_next].sum())
+        delta = r + p.gamma * value_next - value
+        v_old = value if self.v_old is None else self.v_old
+        ex = float(self.e_v[x].sum())  # e.x(s) with the trace before its decay
+        self._decay_and_cut()
+        # True online TD(lambda): dutch trace, then the two-term weight update.
+        self.e_v[x] += 1.0 - p.alpha_v * gl * ex
+        self.v += p.alpha_v * (delta + value - v_old) * self.e_v
+        self.v[x] -= p.alpha_v * (value - v_old)
+        self.v_old = value_next
+        # The actor: the paper's traces, stepped by delta over its bias-corrected RMS.
+        self.e_mu[x] += a - mu
+        self.e_sigma[x] += (a - mu) ** 2 - sigma**2
+        self.td_m2 = (1 - p.td_rate) * self.td_m2 + p.td_rate * delta * delta
+        self.td_w = (1 - p.td_rate) * self.td_w + p.td_rate
+        d = delta / max(math.sqrt(self.td_m2 / self.td_w), TD_RMS_FLOOR)
+        self.w_mu += p.alpha_mu * d * self.e_mu
+        self.w_sigma += p.alpha_sigma * d * self.e_sigma
         return float(delta)
 
 

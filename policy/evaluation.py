@@ -3,7 +3,9 @@
 The learners' weights are frozen; each learned joint is simulated exactly as in training,
 from the demonstration's first target. Three controllers are compared per joint: the learned
 policy with sampled actions (as deployed with exploration), the learned policy's mean action
-(greedy), and the reactive teleoperation baseline, which sees the target.
+(greedy), and the reactive teleoperation baseline, which sees the target. The policy is read in
+the update form of `params` (the normalised form bounds sigma by `sigma_max`, which changes the
+sampled controller only).
 """
 
 from __future__ import annotations

@@ -16,6 +16,11 @@ averaging two draws, biases the sigma step and can collapse exploration prematur
 
 The demonstration is replayed in cycles; the joint keeps its position across the wrap from the
 last row to the first (the learner sees a jump in the elbow state, as on a real restart).
+
+The update is the one `AcrlParams.update` names (the replay runs `policy.acrl.step_one`,
+which dispatches on it): the paper's Algorithm 1 by default, or the normalised option. Both
+forms learn one transition per tick; the replay takes no extra passes over its experience, so
+"minutes of experience" mean the same for either form, offline or online.
 """
 
 from __future__ import annotations
@@ -325,3 +330,5 @@ def warm_up() -> None:
                 mask=np.ones(1, dtype=bool))
     bank.step(feats, feats, reward, mu.copy(), mu, sigma, params, learn=np.ones(1, dtype=bool))
     bank.reset_traces(params)
+    # The normalised form's sync is its own compiled function (the others dispatch inside).
+    bank.reset_traces(AcrlParams.normalised(coder.n_active))

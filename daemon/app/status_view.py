@@ -285,9 +285,60 @@ def _learning(learning: Any) -> list[str]:
                          f"({_plain(ck.get('updates'))} updates) to {_plain(ck.get('path'))}")
     elif "checkpoint" in learning:
         lines.append("  no checkpoint yet")
-    rest = _rest(learning, ("updates", "weights", "checkpoint"))
+    lines += _session(learning)
+    rest = _rest(learning, ("updates", "weights", "checkpoint", *_SESSION_KEYS))
     if rest:
         lines.append(" " + rest)
+    return lines
+
+
+_SESSION_KEYS = ("learner", "act", "replay", "train", "policy", "previous_weights",
+                 "session_rows")
+
+
+def _policy(p: Any) -> str:
+    if not isinstance(p, Mapping):
+        return DASH
+    text = _plain(p.get("source", DASH))
+    if p.get("version") is not None:
+        text += f" v{_plain(p['version'])}"
+    if p.get("experience_min") is not None:
+        text += f", {num(p['experience_min'], '.0f')} min of experience"
+    if p.get("source") == "file" and p.get("path"):
+        text += f" ({_plain(p['path'])})"
+    return text
+
+
+def _session(lr: Mapping[str, Any]) -> list[str]:
+    """The background learner, a session's training run and the policies (issue 14)."""
+    lines = []
+    if "learner" in lr:
+        lines.append(f"  learner: {_plain(lr['learner'])} (learn mode acts: "
+                     f"{_plain(lr.get('act', DASH))})")
+    r = lr.get("replay")
+    if isinstance(r, Mapping) and r.get("state") not in (None, "off"):
+        lines.append(f"  background replay: {_plain(r.get('state'))}, demonstration "
+                     f"{duration(r.get('demo_s'))}, replayed {num(r.get('experience_min'), '.0f')}"
+                     f" min, policy v{_plain(r.get('version'))}")
+        joints = r.get("joints")
+        if isinstance(joints, Mapping) and joints:
+            rows = [["joint", f"error, last {duration(r.get('error_window_s'))}"]]
+            rows += [[str(j), num(_get(v, "error"), ".3f", "rad")] for j, v in joints.items()]
+            lines += _table(rows, "    ")
+    t = lr.get("train")
+    if isinstance(t, Mapping) and t.get("state") not in (None, "idle"):
+        line = f"  training run {_plain(t.get('id'))}: {_plain(t.get('state'))}"
+        if t.get("state") == "running":
+            line += f", {num(100 * (t.get('progress') or 0), '.0f')} %"
+        if t.get("error"):
+            line += f": {_plain(t['error'])}"
+        lines.append(line)
+    pol = lr.get("policy")
+    if isinstance(pol, Mapping):
+        lines.append(f"  policy in use: {_policy(pol.get('in_use'))}; newest learned: "
+                     f"{_policy(pol.get('newest')) if pol.get('newest') else 'none yet'}")
+    if lr.get("previous_weights"):
+        lines.append(f"  previous weights kept at {_plain(lr['previous_weights'])}")
     return lines
 
 
@@ -350,8 +401,33 @@ def format_status(status: Any) -> str:
     return "\n".join(lines)
 
 
+def _evaluated(reply: Mapping[str, Any]) -> str:
+    rows = [["joint", "ACRL sampled", "ACRL greedy", "reactive"]]
+    for j, v in (reply.get("joints") or {}).items():
+        rows.append([str(j), *(num(_get(v, k), ".4f", "rad")
+                               for k in ("acrl_mae", "acrl_greedy_mae", "reactive_mae"))])
+    head = (f"evaluated {_policy(reply.get('policy'))} on the last "
+            f"{duration(reply.get('seconds'))} of the demonstration "
+            f"({_plain(reply.get('rows'))} rows), mean |error|:")
+    return "\n".join([head, *_table(rows)])
+
+
+_SESSION_REPLIES = {
+    "train": lambda r: (f"training run {_plain(r.get('id'))} started: "
+                        f"{num(r.get('minutes'), '.3g')} min of experience, seed "
+                        f"{_plain(r.get('seed'))} (progress in bento-lfd status)"),
+    "evaluate": _evaluated,
+    "save": lambda r: (f"saved {_policy(r.get('policy'))} to {_plain(r.get('path'))}"
+                       + (f"; previous kept at {_plain(r['previous'])}"
+                          if r.get("previous") else "")),
+    "rollback": lambda r: (f"rolled back: {_plain(r.get('path'))} is in use again (mode "
+                           f"{_plain(r.get('mode'))}, {_plain(r.get('result'))})"),
+}
+
+
 def format_reply(cmd: str, reply: Any) -> str:
-    """The answer to a ``mode`` or ``clear_faults`` request, as a line or two."""
+    """The answer to a command (``mode``, ``clear_faults``, ``train``, ``evaluate``,
+    ``save``, ``rollback``), as a line or a short table."""
     if not isinstance(reply, Mapping):
         return _plain(reply)
     if reply.get("ok") is False and "result" not in reply:
@@ -365,6 +441,8 @@ def format_reply(cmd: str, reply: Any) -> str:
         if reply.get("error"):
             line += f": {_plain(reply['error'])}"
         return line
+    if cmd in _SESSION_REPLIES:
+        return _SESSION_REPLIES[cmd](reply)
     if cmd == "clear_faults":
         cleared = reply.get("cleared") or []
         names = [" ".join(str(c.get(k, "")) for k in ("source", "kind")).strip()

@@ -142,6 +142,9 @@ def _policy_rules(cfg: Config) -> None:
     if m > p.memory:
         raise ConfigError(f"policy.memory: must be at least the active feature count "
                           f"{m}, got {p.memory}")
+    if p.update == "normalised" and p.normalised_sigma_max < p.sigma_min:
+        raise ConfigError(f"policy.normalised_sigma_max: must be at least policy.sigma_min "
+                          f"({p.sigma_min}), got {p.normalised_sigma_max}")
 
 
 def _arm_rules(cfg: Config) -> None:

@@ -39,7 +39,8 @@ def _not_lower(old: Any, new: Any) -> str | None:
 
 
 def _rule(key: str) -> Callable[[Any, Any], str | None] | None:
-    if key in ("elbow.gain", "elbow.deadband", "daemon.log_level"):
+    if key in ("elbow.gain", "elbow.deadband", "daemon.log_level") \
+            or key.startswith("dashboard."):  # read by `bento-lfd dashboard`, not the daemon
         return _any
     if key in ("safety.max_velocity", "safety.emg_stale_s", "safety.arm_stale_s",
                "safety.target_stale_s"):

@@ -79,6 +79,9 @@ class DaemonConfig:
     status_socket: str = opt("status.sock", "status socket; a relative name lives in "
                              "$RUNTIME_DIRECTORY, else /run/bento-lfd if it exists, else "
                              "state_dir")
+    status_subscribers: int = opt(32, "live streams (`subscribe`, e.g. dashboards) the status "
+                                  "socket serves at once; more are refused", "",
+                                  within(0, 256))
     log_level: str = opt("info", "logging threshold", "",
                          one_of("debug", "info", "warning", "error"))
 
@@ -255,6 +258,26 @@ class PolicyConfig:
     sigma_min: float = opt(0.01, "floor on sigma", "rad/s", within(1e-6, 1.0))
     trace_cutoff: float = opt(1e-8, "traces below this become exactly zero (no subnormals)",
                               "", non_negative)
+    update: str = opt("paper", "learning rule of every path that learns (train, demo, "
+                      "learn mode): \"paper\" (Algorithm 1 as published) or \"normalised\" "
+                      "(true-online TD(lambda) critic, actor steps on the TD error over its "
+                      "running RMS, sigma bounded; the normalised_* keys; README, \"Learning "
+                      "faster\")", "", one_of("paper", "normalised"))
+    normalised_alpha_v: float = opt(0.5, "update = \"normalised\": critic step size, "
+                                    "divided by m (alpha_v is the paper's)", "",
+                                    within(1e-9, 1.0, "the true-online critic overshoots "
+                                           "beyond 1/m"))
+    normalised_alpha_mu: float = opt(0.08, "update = \"normalised\": actor mean step size on "
+                                     "the normalised TD error, divided by m; alpha_sigma = "
+                                     "alpha_sigma_ratio x this (at 0.12 and 0.16 some runs "
+                                     "ran away)", "", within(1e-9, 1.0))
+    normalised_td_rate: float = opt(0.001, "update = \"normalised\": rate of the running mean "
+                                    "of the squared TD error (it averages over 1/rate "
+                                    "learning ticks)", "", within(1e-6, 1.0))
+    normalised_sigma_max: float = opt(2.0, "update = \"normalised\": bound on sigma (at least "
+                                      "sigma_min)", "rad/s",
+                                      within(0.01, MAX_JOINT_VELOCITY, "the MX-64's no-load "
+                                             "speed"))
     weights: str = opt("", "learned weights for deploy; empty: <state_dir>/weights.npz")
     deploy_learning: bool = opt(False, "in deploy, sample actions and keep learning wherever "
                                 "glove/IMU targets arrive; off: the policies' mean actions")
@@ -274,6 +297,43 @@ class TrainingConfig:
 
 
 @dataclass(frozen=True)
+class LearningConfig:
+    learner: str = opt("replay", "how learn mode learns: replay (a background process replays "
+                       "the session's demonstration so far with Algorithm 1, as `train` does, "
+                       "and hands its policy over) or online (one update per tick on the "
+                       "real arm)", "", one_of("replay", "online"))
+    act: str = opt("teleoperate", "in learn mode with the replay learner, what moves the "
+                   "learned joints: teleoperate (toward the glove/IMU targets, as in record "
+                   "mode) or policy (the newest handed-over policy's mean actions)", "",
+                   one_of("teleoperate", "policy"))
+    cpu_share: float = opt(0.5, "fraction of one core the background learner may use (it "
+                           "also runs under SCHED_IDLE: any other task preempts it)", "",
+                           within(0.01, 1.0))
+    nice: int = opt(10, "the background learner's nice value, where SCHED_IDLE is refused "
+                    "(the daemon keeps its own priority)", "", within(0, 19))
+    handover_s: float = opt(2.0, "how often the background learner hands over its policy",
+                            "s", within(0.1, 600.0))
+    error_window_s: float = opt(120.0, "status shows each policy's greedy error on this last "
+                                "stretch of the session's demonstration", "s", positive)
+
+
+def _listen_address(v: Any) -> str | None:
+    host, sep, port = v.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+        return "must be HOST:PORT, e.g. 127.0.0.1:8787 ([::1]:8787 for IPv6; port 0: any free)"
+    return None
+
+
+@dataclass(frozen=True)
+class DashboardConfig:
+    listen: str = opt("127.0.0.1:8787", "where `bento-lfd dashboard` serves its page; an "
+                      "address other than loopback needs a token", "", _listen_address)
+    rate_hz: float = opt(20.0, "how often the page is updated (its status-socket "
+                         "subscription)", "Hz", within(10.0, 50.0, "live at 10 Hz or more; "
+                                                       "the status socket serves up to 50"))
+
+
+@dataclass(frozen=True)
 class Config:
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
@@ -284,6 +344,8 @@ class Config:
     targets: TargetsConfig = field(default_factory=TargetsConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     training: TrainingConfig = field(default_factory=TrainingConfig)
+    learning: LearningConfig = field(default_factory=LearningConfig)
+    dashboard: DashboardConfig = field(default_factory=DashboardConfig)
     source: str = field(default="<defaults>", compare=False, metadata={"internal": True})
 
     def joint_limits(self, name: str) -> tuple[float, float]:
@@ -312,7 +374,7 @@ def type_name(tp: Any) -> str:
 
 
 __all__ = ["MAX_JOINT_VELOCITY", "MAX_MEMORY", "MAX_TEMPERATURE_C", "MIN_TICK_S",
-           "TAU_TWO_PI_TICKS", "ArmConfig", "Config", "DaemonConfig", "ElbowConfig",
-           "EmgConfig", "GloveConfig", "JointConfig", "JointsConfig", "PolicyConfig",
-           "SafetyConfig", "TargetsConfig", "TrainingConfig", "registered_driver", "toml_name",
-           "type_name"]
+           "TAU_TWO_PI_TICKS", "ArmConfig", "Config", "DaemonConfig", "DashboardConfig",
+           "ElbowConfig", "EmgConfig", "GloveConfig", "JointConfig", "JointsConfig",
+           "LearningConfig", "PolicyConfig", "SafetyConfig", "TargetsConfig", "TrainingConfig",
+           "registered_driver", "toml_name", "type_name"]

@@ -69,6 +69,17 @@ class TickInfo(NamedTuple):
     skipped_now: int    # deadlines skipped just before this tick
 
 
+def ring_tail(ring: np.ndarray, written: int, n: int | None = None) -> np.ndarray:
+    """The last min(n, written) values written round `ring` (all it holds for n None), in no
+    particular order: what a percentile needs, without copying the whole ring."""
+    size = ring.size
+    m = min(size if n is None else n, written, size)
+    end = written % size
+    if m <= end:
+        return ring[end - m:end]
+    return np.concatenate((ring[:end], ring[size - (m - end):]))
+
+
 def _percentiles_ms(values: np.ndarray) -> tuple[float, float]:
     if values.size == 0:
         return math.nan, math.nan
@@ -352,10 +363,24 @@ class TickScheduler:
 
     # -- reporting -------------------------------------------------------------------------
 
-    def stats(self) -> TickStats:
-        """Counters, percentiles (over the ring) and histograms; computed now, on demand."""
-        lat = self._lateness[:min(self._lat_n, self._history)]
-        cmp = self._compute[:min(self._computes, self._history)]
+    def recent_lateness(self, n: int) -> tuple[np.ndarray, float]:
+        """The last `n` ticks' lateness [s] (unordered) and the latest one (NaN before any)."""
+        last = (self._lateness[(self._lat_n - 1) % self._history] if self._lat_n
+                else math.nan)
+        return ring_tail(self._lateness, self._lat_n, n), float(last)
+
+    def counters(self) -> dict[str, Any]:
+        """The cheap part of `stats()`: counts and the run's worst lateness [ms]."""
+        return {"ticks": self._ticks, "overruns": self._overruns, "skipped": self._skipped,
+                "late": self._late, "lateness_max_ms": self._lateness_max * 1e3,
+                "period_s": self._period}
+
+    def stats(self, recent: int | None = None) -> TickStats:
+        """Counters, percentiles and histograms, computed now, on demand. The percentiles are
+        over the ring (the last 65,536 ticks), or over the last `recent` ticks: a full ring
+        costs milliseconds, too much for a status request on the loop."""
+        lat = ring_tail(self._lateness, self._lat_n, recent)
+        cmp = ring_tail(self._compute, self._computes, recent)
         l50, l99 = _percentiles_ms(lat)
         c50, c99 = _percentiles_ms(cmp)
         return TickStats(

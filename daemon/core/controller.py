@@ -9,8 +9,13 @@ states. Per tick (40 ms):
 * the learned joints (wrist flexion, wrist rotation, hand):
   - `record` (Phase I): teleoperated toward the training arm's targets by the reactive
     controller; no learning;
-  - `learn` (online ACRL): the learners' held actions move the joints, and each learner is
-    updated with reward `-|target - angle|` whenever its target is known;
+  - `learn`, with ``learning.learner = "replay"`` (the default): the background learner
+    (`daemon.core.session`) learns from the demonstration; meanwhile the joints are
+    teleoperated as in record mode (``learning.act = "teleoperate"``), or moved by the newest
+    handed-over policy's mean actions (``"policy"``); nothing is updated here;
+  - `learn`, with ``learning.learner = "online"`` (the paper's online ACRL): the learners' held
+    actions move the joints, and each learner is updated with reward `-|target - angle|`
+    whenever its target is known;
   - `deploy` (Phase III): the learned policies' mean actions move the joints; with
     `policy.deploy_learning` the actions are sampled and learning continues where targets
     exist;
@@ -93,13 +98,22 @@ class Controller:
 
     @property
     def acting(self) -> bool:
-        """Learners drive the learned joints (learn, deploy)."""
-        return self.mode in (Mode.LEARN, Mode.DEPLOY)
+        """Learners drive the learned joints (deploy; learn unless teleoperating)."""
+        return self.mode in (Mode.LEARN, Mode.DEPLOY) and not self.teleoperating
 
     @property
     def learning(self) -> bool:
-        return self.mode is Mode.LEARN or (self.mode is Mode.DEPLOY
-                                           and self.cfg.policy.deploy_learning)
+        """The learners are updated here, tick by tick (online learning)."""
+        if self.mode is Mode.LEARN:
+            return self.cfg.learning.learner == "online"
+        return self.mode is Mode.DEPLOY and self.cfg.policy.deploy_learning
+
+    @property
+    def teleoperating(self) -> bool:
+        """The learned joints follow the targets (record; learn while the replay learns)."""
+        return self.mode is Mode.RECORD or (self.mode is Mode.LEARN
+                                            and self.cfg.learning.learner == "replay"
+                                            and self.cfg.learning.act == "teleoperate")
 
     @property
     def sampling(self) -> bool:
@@ -143,7 +157,7 @@ class Controller:
         targets = self.targets(inputs, now)
         pos_l = positions[self.learned]
         learned = False
-        if self.mode is Mode.RECORD:
+        if self.teleoperating:
             known = np.isfinite(targets)
             act = np.where(known, reactive_velocity(np.where(known, targets, pos_l), pos_l,
                                                     self._bounds, self.setup.tick_s), 0.0)

@@ -69,8 +69,11 @@ def _has_capability(bit: int) -> bool:
 
 
 def _set_fifo(priority: int) -> str | None:
+    # SCHED_RESET_ON_FORK: a child (the background learner, a helper) starts under the normal
+    # scheduler instead of inheriting a real-time priority it would compete with the tick at.
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        os.sched_setscheduler(0, os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0),
+                              os.sched_param(priority))
     except PermissionError:
         return (f"realtime_priority = {priority}: SCHED_FIFO was not permitted; continuing "
                 f"with the normal scheduler (permit it with LimitRTPRIO={priority} in the "

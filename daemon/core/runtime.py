@@ -42,15 +42,17 @@ from daemon import version_string
 from daemon.config import Config
 from daemon.core import learners
 from daemon.core.clock import TickScheduler
-from daemon.core.controller import Controller, Mode
+from daemon.core.controller import Controller, Mode, TickOutput
 from daemon.core.device_faults import DeviceFaults
 from daemon.core.events import EventLog
 from daemon.core.ingest import EmgIngest, GloveIngest
 from daemon.core.inputs import GlovePose, Inputs, target_map
+from daemon.core.live import LiveSnapshot
 from daemon.core.mode_switch import ModeRequests, SwitchRefused, reply
 from daemon.core.realtime import apply_realtime, freeze_gc, shorten_gil_switch
 from daemon.core.reload_requests import ReloadRequests
 from daemon.core.safety import FaultLatch, GateLimits, SafetyGate
+from daemon.core.session import Policy, PolicyInfo, PolicySwitch, Session
 from daemon.core.startup import RunOptions, StartupError, emg_normalisation, state_dir
 from daemon.core.status_server import StatusServer, StatusServerError, resolve_socket_path
 from daemon.core.supervision import DeviceHealth, Supervised, supervise, wait_stop
@@ -108,13 +110,17 @@ class Daemon:
         self._velocities = np.zeros(len(self.names))
         self.last_command = np.zeros(len(self.names))
         self.max_command = np.zeros(len(self.names))
+        self.last_output: TickOutput | None = None  # the latest tick's controller output
         self._last_index = -1
-        # A mode switch handed to the tick: (mode, learners loaded for it or None, reply).
-        self._pending_mode: tuple[Mode, Any, asyncio.Future[dict[str, Any]]] | None = None
+        # A mode switch handed to the tick: (the switch, its reply).
+        self._pending_mode: tuple[PolicySwitch, asyncio.Future[dict[str, Any]]] | None = None
         self.mode_switch_state = ""  # "loading", "pending" (for the tick), "applied"
         self._holding = False        # a switch is being prepared: every joint holds meanwhile
         self.modes = ModeRequests(self._switch_to, lambda: self.controller.mode,
                                   self._withdraw_switch)
+        self.session = Session(cfg, self.setup, self.controller, self.weights, self.events,
+                               lambda: self.session_time(self.clock()), self.stop_event,
+                               state_dir(cfg) / "session", self.modes.request)
         self.reloads = ReloadRequests(lambda: self.options.config_path, lambda: self.cfg,
                                       self.notifier, self.events, self.stop_event)
         self.version = version_string()
@@ -193,14 +199,17 @@ class Daemon:
             self.controller.set_mode(Mode.RECORD)
         else:
             self.controller.set_mode(mode, self.weights.read_bank(mode))
+            self.session.loaded("file" if self.weights.path.exists() else "new",
+                                self.weights.path)
+        self.session.dir.mkdir(parents=True, exist_ok=True)
         self.recording = open_recording(self.cfg, self.options, self.devices, self.names,
                                         self.setup.joints, self.t0)
         sock = resolve_socket_path(self.cfg.daemon.status_socket, state_dir(self.cfg))
         sock.parent.mkdir(parents=True, exist_ok=True)
         self.status_path = sock
-        self._status_server = StatusServer(sock, self.status,
-                                           {"mode": self._handle_mode,
-                                            "clear_faults": self._handle_clear})
+        self._status_server = StatusServer(
+            sock, self.status, self._handlers(), live=LiveSnapshot(self),
+            max_subscribers=self.cfg.daemon.status_subscribers)
         self.errors.extend(apply_realtime(self.cfg.daemon.realtime_priority,
                                           self.cfg.daemon.lock_memory))
         return self._status_server
@@ -213,6 +222,7 @@ class Daemon:
                                      name=name)
                       for name, device in self._supervised().items()]
             others += [tg.create_task(self._hold_loop(), name="hold"),
+                       tg.create_task(self.session.run(), name="session"),
                        tg.create_task(self._watchdog_loop(), name="watchdog")]
             if self.options.duration_s is not None:
                 others.append(tg.create_task(self._timer(self.options.duration_s)))
@@ -294,6 +304,10 @@ class Daemon:
             out = self.controller.tick(now, positions, velocities, arm_age, self.inputs,
                                        faulted, hold=hold)
             self.control_time.add(time.perf_counter() - c0)
+            self.last_output = out
+            self.session.on_tick(info.index, hold, self.inputs.emg_diff,
+                                 positions[self.controller.elbow],
+                                 velocities[self.controller.elbow], out.targets)
             cmd = np.asarray(out.gate.out)
             if arm_io and arm_health.connected:
                 try:
@@ -369,16 +383,21 @@ class Daemon:
         """Stop, switch, resume; the reply says applied, superseded, busy or refused."""
         return await self.modes.request(mode)
 
-    async def _switch_to(self, mode: Mode) -> dict[str, Any]:
-        """Prepare off the loop while every joint holds, then hand the switch to the tick."""
+    async def _switch_to(self, target: Mode | PolicySwitch) -> dict[str, Any]:
+        """Prepare off the loop while every joint holds, then hand the switch to the tick.
+        A switch to deploy puts the session's newest learned policy in use."""
+        switch = target if isinstance(target, PolicySwitch) else PolicySwitch(target)
+        mode = switch.mode
         self._holding = True
         self.mode_switch_state = "loading"
         try:
-            bank = None
-            if mode is not Mode.RECORD and self.controller.bank is None:
+            if switch.policy is None and mode is not Mode.RECORD:
+                switch.policy = self.session.policy_for(mode)
+            if switch.policy is None and mode is not Mode.RECORD and self.controller.bank is None:
                 bank = await self.weights.read_for_switch(mode)
+                switch.policy = Policy(bank, PolicyInfo("file", path=str(self.weights.path)))
             fut: asyncio.Future[dict[str, Any]] = asyncio.get_running_loop().create_future()
-            self._pending_mode = (mode, bank, fut)
+            self._pending_mode = (switch, fut)
             self.mode_switch_state = "pending"
             return await fut
         finally:
@@ -396,20 +415,27 @@ class Daemon:
     def _apply_mode(self) -> None:
         """At a tick boundary: the prepared switch, in memory only."""
         assert self._pending_mode is not None
-        mode, bank, fut = self._pending_mode
+        switch, fut = self._pending_mode
+        mode = switch.mode
         self._pending_mode = None
         old = self.controller.mode
         try:
-            self.controller.set_mode(mode, bank)
+            self.controller.set_mode(mode, switch.policy.bank if switch.policy else None)
         except ValueError as exc:
             fut.set_exception(SwitchRefused(str(exc)))
             return
+        self.session.applied(switch)
         self.mode_switch_state = "applied"
         self.gate.reset()
         self._event("mode", old=str(old), new=str(mode))
         log.info("mode %s -> %s", old, mode)
         self.notifier.status(f"mode {mode}")
         fut.set_result(reply("applied", mode, previous=str(old)))
+
+    def _handlers(self) -> dict[str, Any]:
+        """The status socket's commands."""
+        return {"mode": self._handle_mode, "clear_faults": self._handle_clear,
+                **self.session.handlers()}
 
     async def _handle_mode(self, request: dict[str, Any]) -> dict[str, Any]:
         try:
@@ -483,7 +509,7 @@ class Daemon:
         for dev in (self.devices.emg, self.devices.glove, self.devices.arm):
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(dev.close(), 0.2)
-        error = await self.weights.save_at_shutdown()
+        error = await self.weights.save_at_shutdown(self.session.unsaved())
         if error is not None:
             self.errors.append(f"weights not saved: {error}")
         if self.recording is not None:

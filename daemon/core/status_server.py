@@ -17,6 +17,21 @@ without a request, and `control_slots` more that only ever serve one control com
 (``mode``, ``clear_faults``) each, so a fault can be cleared even while leaking or idle
 clients hold every ordinary slot.
 
+A live stream (served when the server is given a `live` snapshot callable):
+
+    {"cmd": "subscribe", "hz": 20}        -> {"ok": true, "subscribed": true, "hz": 20.0, ...}
+                                             then one snapshot per line, pushed at that rate:
+                                             {"seq": N, "dropped": D, ...live snapshot...}
+
+`hz` is 1..50 (default 20) and is rounded to the 10 ms push grid (the reply gives the rate
+served). From then on the connection carries only frames; the client ends it by closing it.
+`seq` counts this subscriber's frames, `dropped` the frames it lost so far. One snapshot is
+built per push for every subscriber due, on the loop, and written without waiting: a
+subscriber that leaves more than 64 KiB unread loses frames (nothing is buffered beyond that,
+and nothing waits for it), and one that has taken no frame for `idle_s` is disconnected. At
+most `max_subscribers` streams at once (each also holds an ordinary slot); more are refused
+with an error reply and the connection stays usable.
+
 The socket is local only (no network listener) and created with mode 0660, so access is
 granted by group membership (the systemd unit runs the daemon as group ``bento-lfd``).
 Each client is served by its own task with bounded waits, so a slow or dead client cannot
@@ -43,6 +58,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
+from daemon.core.live import DEFAULT_SUBSCRIBE_HZ, SUBSCRIBE_HZ, LiveStreams, grid_rate
 from daemon.core.logs import RateLimit
 
 log = logging.getLogger(__name__)
@@ -132,10 +148,14 @@ class StatusServer:
     def __init__(self, path: str | Path, get_status: Callable[[], dict[str, Any]],
                  handlers: Mapping[str, Handler], *, max_clients: int = 64,
                  control_slots: int = 4, idle_s: float = 30.0,
-                 handler_timeout_s: float = 5.0, write_timeout_s: float = 2.0) -> None:
+                 handler_timeout_s: float = 5.0, write_timeout_s: float = 2.0,
+                 live: Callable[[], Mapping[str, Any]] | None = None,
+                 max_subscribers: int = 32) -> None:
         self.path = Path(path)
         self._get_status = get_status
         self._handlers = dict(handlers)
+        self._streams = (LiveStreams(live, _encode, limit=max_subscribers, idle_s=idle_s)
+                         if live is not None else None)
         self.max_clients = max_clients
         self.control_slots = control_slots
         self.idle_s = idle_s
@@ -296,6 +316,8 @@ class StatusServer:
             acceptor.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await acceptor
+        if self._streams is not None:
+            await self._streams.close()
         listener, self._listener = self._listener, None
         if listener is not None:
             listener.close()
@@ -380,6 +402,12 @@ class StatusServer:
                 return  # EOF
             if not line.strip():
                 continue
+            if _peek_cmd(line) == "subscribe":
+                refusal = await self._subscribe(line, reader, writer)
+                if refusal is None:
+                    return  # the stream has ended
+                await self._send(writer, refusal)
+                continue
             await self._send(writer, await self._reply(line))
 
     async def _control_request(self, reader: asyncio.StreamReader,
@@ -428,7 +456,7 @@ class StatusServer:
         if handler is None and cmd == "status":
             return self._status_reply()
         if handler is None:
-            known = sorted({"status", *self._handlers})
+            known = sorted({"status", *self._handlers, *(["subscribe"] if self._streams else [])})
             return _error(f"unknown cmd {cmd!r}; known: {', '.join(known)}")
         try:
             reply = await asyncio.wait_for(handler(request), self.handler_timeout_s)
@@ -457,6 +485,37 @@ class StatusServer:
         out = dict(status)
         out.setdefault("ok", True)
         return out
+
+    # -- live streams ----------------------------------------------------------------------
+
+    def subscription_stats(self) -> dict[str, int]:
+        """Live streams now, and frames built, sent and dropped over the whole run."""
+        return self._streams.stats() if self._streams is not None else {}
+
+    async def _subscribe(self, line: bytes, reader: asyncio.StreamReader,
+                         writer: asyncio.StreamWriter) -> dict[str, Any] | None:
+        """Serve a stream until the client closes it; or the refusal to reply."""
+        streams = self._streams
+        if streams is None:
+            return _error("subscribe is not served here")
+        hz = json.loads(line).get("hz", DEFAULT_SUBSCRIBE_HZ)  # _peek_cmd has parsed it
+        lo, hi = SUBSCRIBE_HZ
+        if isinstance(hz, bool) or not isinstance(hz, int | float) or not lo <= hz <= hi:
+            return _error(f"subscribe: hz must be a number within {lo:g}..{hi:g}, "
+                          f"got {hz!r}")
+        if len(streams) >= streams.limit:
+            return _error(f"too many subscribers (limit {streams.limit})")
+        every, served = grid_rate(hz)
+        await self._send(writer, {"ok": True, "subscribed": True, "hz": served,
+                                  "max_hz": hi})
+        sub = streams.add(writer.transport, every)  # type: ignore[arg-type]
+        try:
+            # The client sends nothing more: read (and discard) only to see it close.
+            while await reader.read(4096):
+                pass
+        finally:
+            streams.remove(sub)
+        return None
 
 
 def _peek_cmd(line: bytes) -> str | None:

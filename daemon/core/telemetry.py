@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 from daemon.config import Config, to_mapping
+from daemon.core.clock import ring_tail
 from daemon.core.controller import MODE_NAMES, Controller, Mode, TickOutput
 from daemon.core.startup import RunOptions, StartupError, state_dir
 from daemon.devices.registry import Devices
@@ -214,8 +215,14 @@ class LatencyRing:
             self._v[self._n % self._v.size] = seconds
             self._n += 1
 
-    def as_dict(self) -> dict[str, Any]:
-        v = self._v[: min(self._n, self._v.size)]
+    def recent(self, n: int) -> tuple[np.ndarray, float]:
+        """The last `n` latencies [s] (unordered) and the latest one (NaN before any)."""
+        last = self._v[(self._n - 1) % self._v.size] if self._n else math.nan
+        return ring_tail(self._v, self._n, n), float(last)
+
+    def as_dict(self, recent: int | None = None) -> dict[str, Any]:
+        """Count, p50, p99 and max [ms] over the ring, or over the last `recent` values."""
+        v = ring_tail(self._v, self._n, recent)
         if not v.size:
             return {"count": 0}
         p50, p99 = np.percentile(v, [50, 99]) * 1e3
@@ -248,9 +255,14 @@ class Observed(Protocol):
     faults: Any           # daemon.core.device_faults.DeviceFaults
     health: dict[str, Any]  # daemon.core.supervision.DeviceHealth by device
     weights: Any          # daemon.core.weights_store.WeightsStore
+    session: Any          # daemon.core.session.Session
     recording: SessionRecording | None
     mode_switch_state: str  # "", "loading", "pending" or "applied"
     clock: Any            # () -> float, the daemon's clock
+
+
+#: Status percentiles are over the last this many ticks (164 s); the run summary's over the run.
+STATUS_WINDOW = 4096
 
 
 def status_snapshot(d: Observed) -> dict[str, Any]:
@@ -271,15 +283,15 @@ def status_snapshot(d: Observed) -> dict[str, Any]:
                 "age_ms": (now - d.inputs.emg_t) * 1e3
                 if math.isfinite(d.inputs.emg_t) else None,
                 "channels": _emg_channels(d)},
-        "ticks": {**d.tick_sched.stats().as_dict(),
-                  "emg_to_command": d.latency.as_dict()},
+        "ticks": {**d.tick_sched.stats(STATUS_WINDOW).as_dict(),
+                  "emg_to_command": d.latency.as_dict(STATUS_WINDOW)},
         "faults": d.latch.faults, "faulted": d.latch.faulted,
         "warnings": dict(d.faults.warnings),
         "devices": {k: {"connected": h.connected, "last_error": h.last_error,
                         "reconnects": h.reconnects, "missed_reads": h.missed_reads}
                     for k, h in d.health.items()},
         "learning": {"updates": c.updates, "weights": str(d.weights.path),
-                     "checkpoint": d.weights.checkpoint_status(now)},
+                     "checkpoint": d.weights.checkpoint_status(now), **d.session.status()},
         "mode_switch": d.mode_switch_state or None,
         "recording": d.recording.status() if d.recording is not None else None,
     }

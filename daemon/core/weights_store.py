@@ -6,12 +6,17 @@ after `offload.FILE_TIMEOUT_S`. A save writes a snapshot of the online learners,
 tick loop just after a tick (`serve_snapshot`), and replaces the file atomically
 (`daemon.core.learners.save`), so that a crash, SIGKILL or a power cut leaves the previous
 checkpoint whole.
+
+The previous file is kept beside it (``weights.prev.npz`` for ``weights.npz``): the first write
+of a run, and every explicit ``save``, first copies the file it replaces there, so that
+``rollback`` (`swap_previous`) can bring it back; rolling back twice undoes the rollback.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -23,6 +28,7 @@ from daemon.core.mode_switch import SwitchRefused
 from daemon.core.offload import OffloadTimeout, run_detached
 from daemon.core.startup import StartupError
 from daemon.core.supervision import wait_stop
+from policy.files import write_atomic
 from policy.weights import WeightsError
 
 log = logging.getLogger("bento_lfd.runtime")
@@ -46,6 +52,43 @@ class WeightsStore:
         self._tick_s = tick_s
         self._checkpoint: dict[str, Any] = {"path": None, "at": None, "updates": 0,
                                             "error": None}
+        self._kept_previous = False  # this run has copied the file it first replaced
+
+    @property
+    def previous_path(self) -> Path:
+        return self.path.with_name(f"{self.path.stem}.prev{self.path.suffix}")
+
+    def _keep_previous(self) -> None:
+        """(detached) Copy the weights file to `previous_path`, atomically, if there is one."""
+        if self.path.exists():
+            write_atomic(self.previous_path, self.path.read_bytes())
+
+    def _write(self, bank: Any, training: dict[str, Any], keep_previous: bool) -> None:
+        """(detached) The write itself, keeping the previous file when asked or first."""
+        if keep_previous or not self._kept_previous:
+            self._keep_previous()
+            self._kept_previous = True
+        learners.save(self.path, self.setup, bank, training)
+
+    def swap_previous(self) -> Any:
+        """(detached) Rollback: the previous file, validated, becomes the weights file and the
+        one it replaces becomes the previous; its learners. StartupError says why not."""
+        prev = self.previous_path
+        if not prev.exists():
+            raise StartupError(f"{prev}: no previous weights file to roll back to")
+        try:
+            bank, _ = learners.load(prev, self.setup)
+        except WeightsError as exc:
+            raise StartupError(f"rollback refused: {exc}") from None
+        if self.path.exists():
+            swap = self.path.with_name(f".{self.path.name}.swap")
+            os.replace(self.path, swap)
+            os.replace(prev, self.path)
+            os.replace(swap, prev)
+        else:
+            os.replace(prev, self.path)
+        self._kept_previous = True
+        return bank
 
     # -- reading -----------------------------------------------------------------------------
 
@@ -105,16 +148,22 @@ class WeightsStore:
             self.snapshot_wanted = None
             return self._snapshot()
 
-    async def save(self) -> str | None:
-        """A snapshot of the online learners, written atomically off the loop; the error
-        text, or None once written."""
+    async def snapshot(self) -> Any:
+        """A copy of the learners in use, taken just after a tick."""
+        return await self._snapshot_after_a_tick()
+
+    async def save(self, keep_previous: bool = False,
+                   training: dict[str, Any] | None = None) -> str | None:
+        """A snapshot of the learners in use, written atomically off the loop (keeping the
+        previous file, see the module docstring); the error text, or None once written."""
         c = self.controller
         if c.bank is None:
             return "no learners"
         bank = await self._snapshot_after_a_tick()
-        training = {"online": True, "updates": c.updates, "mode": str(c.mode)}
+        training = {"online": True, "updates": c.updates, "mode": str(c.mode),
+                    **(training or {})}
         try:
-            await run_detached(learners.save, self.path, self.setup, bank, training,
+            await run_detached(self._write, bank, training, keep_previous,
                                timeout_s=offload.FILE_TIMEOUT_S, name="bento-lfd-checkpoint")
         except (OSError, ValueError, OffloadTimeout) as exc:
             log.error("%s: weights not saved: %s", self.path, exc)
@@ -135,15 +184,16 @@ class WeightsStore:
                 self._events("checkpoint", path=str(self.path),
                              updates=self.controller.updates)
 
-    async def save_at_shutdown(self) -> str | None:
-        """The final save, if anything was learned; the error text, or None."""
+    async def save_at_shutdown(self, learned: dict[str, Any] | None = None) -> str | None:
+        """The final save, if anything was learned (online updates, or `learned`: what the
+        session's background learner or training made); the error text, or None."""
         c = self.controller
-        if not (c.updates > 0 and c.bank is not None):
+        if not ((c.updates > 0 or learned is not None) and c.bank is not None):
             return None
-        error = await self.save()
+        error = await self.save(training=learned)
         if error is None:
             self.saved = str(self.path)
-            log.info("online-learned weights saved to %s", self.path)
+            log.info("learned weights saved to %s", self.path)
         return error
 
     def checkpoint_status(self, now: float) -> dict[str, Any] | None:

@@ -61,7 +61,7 @@ from daemon.recording.reader import ReadReport, read_stream
 from policy.demonstration import TICK_TOLERANCE, Demonstration, check_demonstration, write_csv
 
 __all__ = ["MIN_EPISODE_S", "TICK_STREAM", "Episode", "ExportReport", "demonstration_checks",
-           "demonstration_from_recording", "export_csv"]
+           "demonstration_from_recording", "episode_runs", "export_csv"]
 
 log = logging.getLogger(__name__)
 
@@ -303,6 +303,14 @@ def _is_episode(rows: int, tick_s: float, min_episode_s: float) -> bool:
     return rows >= 2 and rows * tick_s >= min_episode_s - 1e-9 * tick_s
 
 
+def episode_runs(good: np.ndarray, index: np.ndarray, tick_s: float,
+                 min_episode_s: float) -> list[tuple[int, int]]:
+    """The [start, stop) rows of every episode: runs of complete rows (`good`) whose tick
+    `index` steps by exactly 1, at least `min_episode_s` long. The rule `export`, `train` and
+    the daemon's background learner share."""
+    return [r for r in _runs(good, index) if _is_episode(r[1] - r[0], tick_s, min_episode_s)]
+
+
 # -- the demonstration --------------------------------------------------------------------------
 
 
@@ -387,15 +395,15 @@ def demonstration_from_recording(
         good &= np.isfinite(v)
     grid = _grid(d, rows, cols, tick_s)
     runs = _runs(good, grid.index)
-    kept = [r for r in runs if _is_episode(r[1] - r[0], grid.tick_s, min_episode_s)]
+    kept = episode_runs(good, grid.index, grid.tick_s, min_episode_s)
     if not kept:
         raise _no_episode(d, runs, good, needed, grid, min_episode_s)
     demo, pos = _concatenate(cols, joints, kept, grid.tick_s, str(d))
     _check_ranges(d, demo, cols["t"][pos], limits, velocity_bounds)
     episodes = tuple(Episode(int(grid.index[a]), a, b - a, (b - a) * grid.tick_s,
                              float(grid.sched[a])) for a, b in kept)
-    episode_runs = set(kept)
-    short = [b - a for a, b in runs if (a, b) not in episode_runs]
+    kept_runs = set(kept)
+    short = [b - a for a, b in runs if (a, b) not in kept_runs]
     report = ExportReport(
         rows_total=len(rows), rows_kept=len(demo), rows_incomplete=int((~good).sum()),
         runs=len(runs), episodes=episodes, runs_short=len(short), rows_short=sum(short),

@@ -27,7 +27,7 @@ def test_the_commit_is_read_from_the_checkout() -> None:
 
 
 async def test_recordings_and_weights_name_the_version(tmp_path: Path) -> None:
-    cfg = make_cfg(tmp_path)
+    cfg = make_cfg(tmp_path, learning={"learner": "online"})
     weights = tmp_path / "w.npz"
     daemon, _ = make_daemon(cfg, Mode.LEARN, 1.5, tmp_path, weights=weights)
     await run_with(daemon)

@@ -193,9 +193,10 @@ def test_warm_up_compiles_the_daemons_per_tick_entry_points() -> None:
     import sys
     from pathlib import Path
 
-    code = ("from policy import acrl, tiles; from policy.training import warm_up; warm_up(); "
+    code = ("from policy import acrl, acrl_normalised as an, tiles; "
+            "from policy.training import warm_up; warm_up(); "
             "print(all(k.signatures for k in (acrl.learn_all, acrl.policy_all, acrl.step_all, "
-            "tiles.encode_many)))")
+            "acrl.renormalise, an.renormalise_normalised, tiles.encode_many)))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          cwd=Path(__file__).resolve().parents[2], timeout=300)
     assert out.returncode == 0, out.stderr

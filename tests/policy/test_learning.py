@@ -5,18 +5,22 @@ import numpy as np
 import pytest
 
 from daemon.app.synthetic import generate_demonstration
-from daemon.config import Config
+from daemon.config import Config, from_mapping
 from daemon.core.learners import setup_from_config
 from policy.evaluation import evaluate
 from policy.training import Replay, train
 
 
 @pytest.fixture(scope="module")
-def trained() -> tuple:
+def demos() -> tuple:
     cfg = Config()
-    setup = setup_from_config(cfg)
-    demo = generate_demonstration(cfg, 300.0, seed=11)
-    held_out = generate_demonstration(cfg, 120.0, seed=12)
+    return generate_demonstration(cfg, 300.0, seed=11), generate_demonstration(cfg, 120.0, seed=12)
+
+
+@pytest.fixture(scope="module")
+def trained(demos: tuple) -> tuple:
+    setup = setup_from_config(Config())
+    demo, held_out = demos
     bank = setup.new_bank()
     replay = Replay(demo, setup.joints, setup.space, setup.coder, setup.params, bank,
                     setup.tick_s, setup.hold_s, setup.bounds, seed=3)
@@ -60,3 +64,21 @@ def test_training_is_reproducible_with_a_seed() -> None:
     other = Replay(demo, setup.joints, setup.space, setup.coder, setup.params,
                    setup.new_bank(), setup.tick_s, setup.hold_s, setup.bounds, seed=43)
     assert not np.array_equal(train(other, 3.0, 60.0).curve, curves[0])
+
+
+def test_the_normalised_update_learns_in_a_third_of_the_experience(demos: tuple) -> None:
+    """policy.update = "normalised" (issue 14) after 15 minutes: on the paper's form the last
+    two-minute window of training is 0.084-0.134 rad and the held-out greedy error 0.07-0.10
+    (10 seeds); the option's were at most 0.074 and 0.080 in the same 10 seeds."""
+    setup = setup_from_config(from_mapping({"policy": {"update": "normalised"}}))
+    assert setup.params.update == "normalised"
+    demo, held_out = demos
+    bank = setup.new_bank()
+    replay = Replay(demo, setup.joints, setup.space, setup.coder, setup.params, bank,
+                    setup.tick_s, setup.hold_s, setup.bounds, seed=3)
+    result = train(replay, 15.0, 120.0)
+    ev = evaluate(held_out, setup.joints, bank, setup.coder, setup.params, setup.space,
+                  setup.bounds, setup.tick_s, setup.hold_s)
+    for k, (joint, s) in enumerate(ev.summary().items()):
+        assert result.curve[-1, k, 0] < 0.08, joint
+        assert s.acrl_greedy_mae < 0.085, (joint, s)

@@ -1,5 +1,6 @@
 """`bento-lfd status`: ask the running daemon over its status socket (`--json`, `--watch`),
-or switch its mode or clear its latched faults."""
+or switch its mode, clear its latched faults, or control the session's policies (train,
+evaluate, save, roll back)."""
 
 from __future__ import annotations
 
@@ -30,7 +31,33 @@ def add_parser(subparsers: Any) -> None:
                    help="switch the running daemon's mode (stop, switch, resume)")
     g.add_argument("--clear-faults", action="store_true",
                    help="clear latched faults whose condition has gone")
+    g.add_argument("--train", nargs="?", type=float, const=-1.0, metavar="MINUTES",
+                   help="train afresh on this session's demonstration, in the background "
+                   "(default: training.minutes); progress in status")
+    g.add_argument("--evaluate", nargs="?", type=float, const=-1.0, metavar="SECONDS",
+                   help="the policy in use's error on the last SECONDS of the session's "
+                   "demonstration (default: learning.error_window_s)")
+    g.add_argument("--save", action="store_true",
+                   help="save the policy in use to the weights file, keeping the previous")
+    g.add_argument("--rollback", action="store_true",
+                   help="put the previous weights file back, and in use")
     s.set_defaults(func=run)
+
+
+def _request(args: argparse.Namespace) -> dict[str, Any]:
+    if args.mode:
+        return {"cmd": "mode", "mode": args.mode}
+    if args.clear_faults:
+        return {"cmd": "clear_faults"}
+    if args.train is not None:
+        return {"cmd": "train", **({"minutes": args.train} if args.train >= 0 else {})}
+    if args.evaluate is not None:
+        return {"cmd": "evaluate", **({"seconds": args.evaluate} if args.evaluate >= 0 else {})}
+    if args.save:
+        return {"cmd": "save"}
+    if args.rollback:
+        return {"cmd": "rollback"}
+    return {"cmd": "status"}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -43,20 +70,18 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = config(args)
     path = resolve_socket_path(cfg.daemon.status_socket, state_dir(cfg))
+    request = _request(args)
     if args.watch:
-        if args.json or args.mode or args.clear_faults:
-            raise UsageError("status --watch shows the status only (not with --json, --mode "
-                             "or --clear-faults)")
+        if args.json or request["cmd"] != "status":
+            raise UsageError("status --watch shows the status only (not with --json or a "
+                             "command)")
         if not sys.stdout.isatty():
             raise UsageError("status --watch needs a terminal; programs use status --json")
         return _watch(path)
-    request: dict[str, Any] = {"cmd": "status"}
-    if args.mode:
-        request = {"cmd": "mode", "mode": args.mode}
-    elif args.clear_faults:
-        request = {"cmd": "clear_faults"}
+    # evaluate waits for the learner's answer; the others are answered at once
+    timeout = 8.0 if request["cmd"] == "evaluate" else 6.0
     try:
-        reply = asyncio.run(query(path, request))
+        reply = asyncio.run(query(path, request, timeout=timeout))
     except StatusUnavailable as exc:
         print(f"bento-lfd status: {exc}", file=sys.stderr)
         return EXIT_RUNTIME

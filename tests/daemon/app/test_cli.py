@@ -276,7 +276,7 @@ def test_each_command_is_its_own_module_in_help_order() -> None:
     from daemon.app import cli
 
     names = ["demo", "run", "train", "evaluate", "export", "probe", "simulate", "calibrate",
-             "status"]
+             "status", "dashboard"]
     assert [m.__name__.rsplit(".", 1)[1] for m in cli.COMMANDS] == names
     parser = cli.build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))

@@ -198,3 +198,56 @@ def test_mode_and_clear_replies_read_as_sentences(cmd: str, reply: dict, want: s
     text = format_reply(cmd, reply)
     no_json(text)
     assert text.startswith(want)
+
+
+SESSION = {
+    "learner": "replay", "act": "teleoperate", "session_rows": 4500,
+    "replay": {"state": "replaying", "version": 83, "demo_s": 170.0, "experience_min": 9550.2,
+               "error_window_s": 120.0,
+               "joints": {"wrist_flex": {"experience_min": 9550.2, "error": 0.0581,
+                                         "version": 83},
+                          "hand": {"experience_min": 9550.2, "error": None, "version": 83}},
+               "curve": [{"t": 12.0, "version": 1, "experience_min": 3.0,
+                          "error": {"wrist_flex": 0.2}}],
+               "process": {"running": True, "pid": 4242, "starts": 1, "last_exit": None}},
+    "train": {"state": "running", "id": 2, "progress": 0.37, "minutes": 45.0, "curve": [],
+              "error": None},
+    "policy": {"in_use": {"source": "replay", "version": 83, "path": "/s/policy-83.npz",
+                          "at": 170.0, "experience_min": 9550.2, "errors": None},
+               "newest": None},
+    "previous_weights": "/var/lib/bento-lfd/weights.prev.npz",
+}
+
+
+def test_the_session_reads_as_sentences() -> None:
+    text = format_status({**STATUS, "learning": {**STATUS["learning"], **SESSION}})
+    no_json(text)
+    assert "learner: replay (learn mode acts: teleoperate)" in text
+    assert "background replay: replaying, demonstration 2:50, replayed 9550 min, policy v83" \
+        in text
+    assert re.search(r"wrist_flex\s+0\.058 rad", text) and re.search(r"hand\s+-", text)
+    assert "training run 2: running, 37 %" in text
+    assert "policy in use: replay v83, 9550 min of experience; newest learned: none yet" in text
+    assert "previous weights kept at /var/lib/bento-lfd/weights.prev.npz" in text
+
+
+@pytest.mark.parametrize(("cmd", "reply", "want"), [
+    ("train", {"ok": True, "result": "started", "id": 3, "minutes": 45.0, "seed": 0},
+     "training run 3 started: 45 min of experience, seed 0"),
+    ("save", {"ok": True, "path": "/w.npz", "previous": "/w.prev.npz",
+              "policy": {"source": "replay", "version": 9, "experience_min": 120.0}},
+     "saved replay v9, 120 min of experience to /w.npz; previous kept at /w.prev.npz"),
+    ("rollback", {"ok": True, "result": "applied", "mode": "deploy", "path": "/w.npz"},
+     "rolled back: /w.npz is in use again (mode deploy, applied)"),
+    ("rollback", {"ok": False, "error": "/w.prev.npz: no previous weights file to roll back to"},
+     "rollback: refused: /w.prev.npz: no previous weights file to roll back to"),
+    ("evaluate", {"ok": True, "seconds": 60.0, "rows": 1501,
+                  "policy": {"source": "file", "path": "/w.npz"},
+                  "joints": {"hand": {"acrl_mae": 0.031, "acrl_greedy_mae": 0.022,
+                                      "reactive_mae": 0.02}}},
+     "evaluated file (/w.npz) on the last 1:00 of the demonstration (1501 rows)"),
+])
+def test_session_replies_read_as_sentences(cmd: str, reply: dict, want: str) -> None:
+    text = format_reply(cmd, reply)
+    no_json(text)
+    assert want in text

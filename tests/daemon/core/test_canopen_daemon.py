@@ -39,6 +39,7 @@ def _no_runtime_dir(monkeypatch: pytest.MonkeyPatch) -> None:
 def can_cfg(tmp_path: Path, **arm: Any) -> Config:
     channel = f"daemon-can-{next(_channels)}"
     return from_mapping({"daemon": {"state_dir": str(tmp_path / "s"), "event_loop": "asyncio"},
+                         "learning": {"learner": "online"},  # learn mode acts on the CAN joints
                          "arm": {"driver": "canopen", "can_interface": "virtual",
                                  "can_channel": channel,
                                  # the simulator's thread shares this process's GIL

@@ -62,6 +62,10 @@ class Notify:
 SHORT_EPISODES = "[training]\nmin_episode_s = 1.0\n"
 
 
+# The paper's online learning (the default is the background replay learner).
+ONLINE = '[learning]\nlearner = "online"\n'
+
+
 def start(tmp_path: Path, *args: str, extra: str = "") -> tuple[subprocess.Popen, Notify, Path]:
     state = tmp_path / "state"
     cfg = tmp_path / "c.toml"
@@ -79,7 +83,7 @@ def test_sigterm_stops_cleanly_and_saves_learned_weights(tmp_path: Path) -> None
     rec = tmp_path / "rec"
     weights = tmp_path / "online.npz"
     proc, notify, cfg = start(tmp_path, "--mode", "learn", "--record", str(rec), "--weights",
-                              str(weights), "--json")
+                              str(weights), "--json", extra=ONLINE)
     try:
         notify.wait_for("READY=1")
         notify.wait_for("WATCHDOG=1")  # fed from the control loop while it runs
@@ -144,7 +148,7 @@ def test_recording_survives_sigkill(tmp_path: Path) -> None:
 def test_sigkill_in_learn_mode_keeps_the_last_checkpoint(tmp_path: Path) -> None:
     weights = tmp_path / "online.npz"
     proc, notify, cfg = start(tmp_path, "--mode", "learn", "--weights", str(weights),
-                              extra="[policy]\ncheckpoint_s = 1.0\n")
+                              extra="[policy]\ncheckpoint_s = 1.0\n" + ONLINE)
     try:
         notify.wait_for("READY=1")
         end = time.monotonic() + 60

@@ -1,4 +1,5 @@
-"""Weights files checked against the configuration: the learning tick and the action hold."""
+"""Weights files checked against the configuration: the learning tick, the action hold and
+the update form (`policy.update`)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from daemon_kit import make_cfg, make_daemon, run_with
 
 from daemon.app.synthetic import generate_demonstration
 from daemon.config import Config, from_mapping
@@ -18,15 +20,18 @@ from daemon.core.startup import RunOptions, StartupError
 from daemon.devices.registry import Devices
 from daemon.devices.simulated import person_for
 from drivers.sim.fakes import fakes_from_config
-from policy.acrl import UPDATE_FORM
+from policy.acrl import UPDATE_FORM, UPDATE_FORMS
+from policy.acrl_layout import TD_W
 from policy.training import Replay, train
 from policy.weights import WeightsError, save_weights
 
 
-def _cfg(tmp_path: Path, tick_s: float = 0.04, hold_s: float = 0.075) -> Config:
+def _cfg(tmp_path: Path, tick_s: float = 0.04, hold_s: float = 0.075,
+         update: str = "paper") -> Config:
     return from_mapping({"daemon": {"state_dir": str(tmp_path / "state"),
                                     "event_loop": "asyncio", "tick_s": tick_s,
-                                    "action_hold_s": hold_s}})
+                                    "action_hold_s": hold_s},
+                         "policy": {"update": update}})
 
 
 def _saved(tmp_path: Path, cfg: Config, name: str = "w.npz") -> Path:
@@ -140,3 +145,60 @@ def test_evaluate_refuses_weights_of_another_hold(tmp_path: Path,
         in err
     assert "Traceback" not in err
 
+
+
+def test_a_normalised_file_records_its_form_and_parameters(tmp_path: Path) -> None:
+    cfg = _cfg(tmp_path, update="normalised")
+    path = _saved(tmp_path, cfg)
+    bank, meta = learners.load(path, learners.setup_from_config(cfg))
+    assert meta["update_form"] == UPDATE_FORMS["normalised"]
+    hp = meta["hyper_parameters"]
+    assert (hp["update"], hp["td_rate"], hp["sigma_max"]) == ("normalised", 0.001, 2.0)
+    assert hp["alpha_v"] == pytest.approx(0.5 / 51) and hp["update_form"] == meta["update_form"]
+    assert bank.n_learners == 3
+    # The paper's files are as they were: no key of the option.
+    paper_meta = json.loads(bytes(np.load(_saved(tmp_path, _cfg(tmp_path), "p.npz"))["meta"])
+                            .decode())
+    assert paper_meta["update_form"] == UPDATE_FORM
+    assert "update" not in paper_meta["hyper_parameters"]
+
+
+@pytest.mark.parametrize("trained, configured", [("paper", "normalised"),
+                                                 ("normalised", "paper")])
+def test_weights_of_the_other_form_are_refused_naming_both(tmp_path: Path, trained: str,
+                                                           configured: str) -> None:
+    path = _saved(tmp_path, _cfg(tmp_path, update=trained))
+    with pytest.raises(WeightsError) as info:
+        learners.load(path, learners.setup_from_config(_cfg(tmp_path, update=configured)))
+    msg = str(info.value)
+    assert msg.startswith(f"{path}: trained with policy.update = {trained!r} "
+                          f"({UPDATE_FORMS[trained]}), this configuration has {configured!r} "
+                          f"({UPDATE_FORMS[configured]})"), msg
+
+
+def test_an_unknown_form_is_refused(tmp_path: Path) -> None:
+    cfg = _cfg(tmp_path)
+    path = _legacy(tmp_path, cfg, (), update_form="natural: something else")
+    with pytest.raises(WeightsError, match=r"legacy\.npz: update form 'natural: something "
+                       r"else' is not one this version knows; this configuration has "
+                       r"policy\.update = 'paper'"):
+        learners.load(path, learners.setup_from_config(cfg))
+
+
+async def test_learn_mode_learns_online_with_the_normalised_form(tmp_path: Path) -> None:
+    """The daemon's per-tick update (`LearnerBank.step` from the controller) runs the form
+    the configuration names, and its checkpoint says so."""
+    cfg = make_cfg(tmp_path, learning={"learner": "online"}, policy={"update": "normalised"})
+    weights = tmp_path / "online.npz"
+    daemon, _ = make_daemon(cfg, Mode.LEARN, 2.0, tmp_path, weights=weights)
+    summary = await run_with(daemon)
+    assert summary.exit_code == 0 and summary.learning_updates > 20
+    # Only the normalised kernel keeps TD statistics: its weight grows with every update.
+    assert daemon.controller.bank is not None
+    assert (daemon.controller.bank.scal[:, TD_W] > 0.01).all()
+    setup = learners.setup_from_config(cfg)
+    bank, meta = learners.load(weights, setup)
+    assert meta["update_form"] == UPDATE_FORMS["normalised"]
+    assert np.abs(bank.arrays(setup.params)["w_mu"]).sum() > 0
+    with pytest.raises(WeightsError, match=r"trained with policy\.update = 'normalised'"):
+        learners.load(weights, learners.setup_from_config(make_cfg(tmp_path)))

@@ -50,7 +50,7 @@ def test_permitted_requests_are_applied_silently(no_real_calls: list[tuple],
                                                  caplog: pytest.LogCaptureFixture) -> None:
     caplog.set_level(logging.INFO)
     assert realtime.apply_realtime(40, True) == []
-    assert ("sched", 0, os.SCHED_FIFO, 40) in no_real_calls
+    assert ("sched", 0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, 40) in no_real_calls
     assert ("mlockall", realtime._mcl_flags()) in no_real_calls
     assert _warnings(caplog) == []
 

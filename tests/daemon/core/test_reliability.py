@@ -257,7 +257,7 @@ async def test_repeated_no_op_requests_do_not_flood_the_event_log(tmp_path: Path
 
 
 async def test_online_learning_is_checkpointed_and_status_says_when(tmp_path: Path) -> None:
-    cfg = make_cfg(tmp_path, policy={"checkpoint_s": 0.5})
+    cfg = make_cfg(tmp_path, policy={"checkpoint_s": 0.5}, learning={"learner": "online"})
     weights = tmp_path / "online.npz"
     daemon, _ = make_daemon(cfg, Mode.LEARN, None, tmp_path, weights=weights)
     seen: dict = {}

@@ -54,7 +54,7 @@ async def test_record_mode_teleoperates_and_records_every_stream(tmp_path: Path)
 
 
 async def test_learn_mode_learns_online_and_saves_weights(tmp_path: Path) -> None:
-    cfg = make_cfg(tmp_path)
+    cfg = make_cfg(tmp_path, learning={"learner": "online"})
     weights = tmp_path / "online.npz"
     daemon, _ = make_daemon(cfg, Mode.LEARN, 2.0, tmp_path, weights=weights)
     summary = await run_with(daemon)
@@ -174,7 +174,7 @@ async def test_device_fault_latches_until_condition_gone_and_cleared(tmp_path: P
 
 
 async def test_mode_switch_through_the_status_socket_stops_then_resumes(tmp_path: Path) -> None:
-    cfg = make_cfg(tmp_path)
+    cfg = make_cfg(tmp_path, learning={"learner": "online"})
     daemon, _ = make_daemon(cfg, Mode.RECORD, 3.0, tmp_path, weights=tmp_path / "w.npz")
     replies: list[dict] = []
 
@@ -341,7 +341,7 @@ async def test_one_missed_arm_read_stops_every_joint_for_that_tick_only(tmp_path
 async def test_missed_arm_reads_never_poison_online_learning(tmp_path: Path) -> None:
     # A tick that could not read the arm has no state and no reward: learning from it would
     # put NaN into the weights for good (found by the daemon soak).
-    cfg = make_cfg(tmp_path)
+    cfg = make_cfg(tmp_path, learning={"learner": "online"})
     weights = tmp_path / "online.npz"
     daemon, dev = make_daemon(cfg, Mode.LEARN, 3.0, tmp_path, weights=weights)
 
