@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
 from policy.acrl import AcrlParams
 from policy.acrl_normalised import TD_RMS_FLOOR
+from policy.state_layout import StateSpace, joint_signal, movement_time
 from policy.tiles import TileCoder
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
@@ -32,10 +34,12 @@ def encode_numpy(coder: TileCoder, x: np.ndarray) -> np.ndarray:
     """Active indices of one state, vectorised over the tilings."""
     offsets, scale, starts, seed = coder.tables
     v = np.clip(np.nan_to_num(np.asarray(x, dtype=np.float64), nan=0.0), 0.0, 1.0)
+    # A learner with fewer inputs than the coder uses the first len(x) displacements.
+    offsets = offsets[:, :v.size]
     c = np.floor(v[None, :] * scale[:, None] + offsets).astype(np.int64).astype(np.uint64)
     with np.errstate(over="ignore"):  # the hash wraps modulo 2**64 on purpose
         h = seed * _POLY + np.arange(coder.n_tilings, dtype=np.uint64)
-        for d in range(coder.n_inputs):
+        for d in range(v.size):
             h = h * _POLY + c[:, d]
         h = _mix(h ^ _GOLDEN)
     sizes = (starts[1:] - starts[:-1]).astype(np.uint64)
@@ -171,3 +175,87 @@ def reference_replay(fixed: np.ndarray, targets: Mapping[str, np.ndarray],
             x = x_next
             mu, sigma = ln.policy(x)
     return errors
+
+
+def _raw_signal(demo: object, name: str, space: StateSpace) -> np.ndarray:
+    if name == "movement_time":
+        return movement_time(demo.t, demo.emg_diff, space.movement_threshold,  # type: ignore[attr-defined]
+                             space.movement_rest_s)
+    if name in ("emg_diff", "elbow", "elbow_vel"):
+        return np.asarray(getattr(demo, name))
+    return np.asarray(demo.signals[name])  # type: ignore[attr-defined]
+
+
+def _reference_state(inputs: Sequence[Any], joints: Sequence[str],
+                     raw: Mapping[str, np.ndarray], row: int, pos: np.ndarray, vel: np.ndarray,
+                     coder: TileCoder) -> np.ndarray:
+    """Active features of one learner's state, from scratch: its inputs in order."""
+    x = []
+    for spec in inputs:
+        js = joint_signal(spec.signal)
+        if js is not None and js[0] in joints:
+            q = list(joints).index(js[0])
+            v = vel[q] if js[1] else pos[q]
+        else:
+            v = raw[spec.signal][row]
+        z = (v - spec.lo) / (spec.hi - spec.lo)
+        x.append(z if math.isfinite(z) else 0.5)
+    return encode_numpy(coder, np.array(x))
+
+
+def reference_layout_replay(demo: object, joints: Sequence[str], space: StateSpace,
+                            bounds: Mapping[str, float], coder: TileCoder, params: AcrlParams,
+                            tick_s: float, hold_s: float, n_ticks: int, seed: int
+                            ) -> tuple[np.ndarray, list[ReferenceLearner]]:
+    """The replay with every learner's layout (inputs and reward, `policy.state_layout`),
+    all joints stepped together one tick at a time, each state built from scratch; returns
+    |error| (n_ticks, J) and the learners. One run; the same random stream as `Replay`."""
+    rng = np.random.Generator(np.random.PCG64(seed))
+    n_j = len(joints)
+    first = rng.standard_normal(n_j)
+    noise = rng.standard_normal((n_ticks, n_j))
+    lays = [space.layout(j) for j in joints]
+    lim = np.array([space.joints[j] for j in joints])
+    bound = np.array([bounds[j] for j in joints])
+    tgt = np.stack([np.asarray(demo.targets[j]) for j in joints], axis=1)  # type: ignore[attr-defined]
+    n_rows = tgt.shape[0]
+    raw = {s.signal: _raw_signal(demo, s.signal, space) for lay in lays for s in lay.inputs
+           if not (joint_signal(s.signal) and joint_signal(s.signal)[0] in joints)}
+
+    def state(k: int, row: int, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
+        return _reference_state(lays[k].inputs, joints, raw, row, pos, vel, coder)
+
+    learners = [ReferenceLearner(coder.memory, params) for _ in joints]
+    pos = np.clip(tgt[0], lim[:, 0], lim[:, 1])
+    xs = [state(k, 0, pos, np.zeros(n_j)) for k in range(n_j)]
+    pol = [ln.policy(x) for ln, x in zip(learners, xs, strict=True)]
+    action = np.array([m + s * first[k] for k, (m, s) in enumerate(pol)])
+    drawn_from = list(pol)
+    hold_left, row = hold_s, 0
+    errors = np.empty((n_ticks, n_j))
+    for i in range(n_ticks):
+        draw = hold_left < tick_s - 1e-9
+        seg1 = hold_left if draw else tick_s
+        before, prev_action = pos.copy(), action.copy()
+        pos = np.clip(pos + np.clip(action, -bound, bound) * seg1, lim[:, 0], lim[:, 1])
+        if draw:
+            action = np.array([m + s * noise[i, k] for k, (m, s) in enumerate(pol)])
+            drawn_from = list(pol)
+            pos = np.clip(pos + np.clip(action, -bound, bound) * (tick_s - seg1), lim[:, 0],
+                          lim[:, 1])
+        hold_left = hold_s - (tick_s - seg1) if draw else hold_left - tick_s
+        nxt = (row + 1) % n_rows
+        vel = (pos - before) / tick_s
+        for k in range(n_j):
+            w = lays[k].reward
+            err = abs(tgt[nxt, k] - pos[k])
+            errors[i, k] = err
+            t_vel = (tgt[nxt, k] - tgt[row, k]) / tick_s
+            r = -(w.angle * err + w.velocity * abs(t_vel - vel[k]) + w.effort * abs(action[k])
+                  + w.jerk * abs(action[k] - prev_action[k]))
+            x_next = state(k, nxt, pos, vel)
+            learners[k].update(xs[k], x_next, r, action[k], *drawn_from[k])
+            xs[k] = x_next
+            pol[k] = learners[k].policy(x_next)
+        row = nxt
+    return errors, learners

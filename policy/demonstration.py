@@ -11,6 +11,12 @@ Columns (header row first, comma-separated, any order, unknown extra columns ign
 ``J``      rad    optional: J's measured angle during the recording
 ========== ====== ============================================================
 
+Extra signal columns (optional; read only when a learner's inputs need them, see
+:mod:`policy.state_layout`): ``emg_biceps``, ``emg_triceps`` (normalised smoothed levels),
+``wrist_roll`` (rad), and ``J`` / ``J_vel`` (rad, rad/s) of an arm joint that is not learned.
+A requested ``J_vel`` may be absent when ``J`` is requested too: it is then J's backward
+difference over the tick (0 on the first row).
+
 :func:`read_csv` validates everything a learner relies on and reports each problem as a
 :class:`DemonstrationError` whose message names the file, then the column and the CSV line
 number (the header is line 1), the value and the bound it breaks. A table needs at least two
@@ -100,7 +106,8 @@ class Demonstration:
     """A tick-rate demonstration: (T,) float64 columns, read-only copies.
 
     ``targets`` maps each learned joint to its target column, in column order; ``measured``
-    maps some of those joints to their measured angles. ``source`` names where it came from.
+    maps some of those joints to their measured angles. ``signals`` holds extra named columns
+    (see the module docstring). ``source`` names where it came from.
     """
 
     t: np.ndarray
@@ -110,23 +117,30 @@ class Demonstration:
     targets: dict[str, np.ndarray]
     measured: dict[str, np.ndarray] = field(default_factory=dict)
     source: str = ""
+    signals: dict[str, np.ndarray] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         for name in REQUIRED_COLUMNS:
             object.__setattr__(self, name, _vector(name, getattr(self, name)))
         targets = {str(j): _vector(f"targets[{j!r}]", v) for j, v in self.targets.items()}
         measured = {str(j): _vector(f"measured[{j!r}]", v) for j, v in self.measured.items()}
+        signals = {str(k): _vector(f"signals[{k!r}]", v) for k, v in self.signals.items()}
+        for k in signals:
+            if k in REQUIRED_COLUMNS or k.startswith(TARGET_PREFIX) or k in targets:
+                raise ValueError(f"Demonstration.signals[{k!r}]: clashes with a table column")
         for j in measured:
             if j not in targets:
                 raise ValueError(f"Demonstration.measured[{j!r}]: joint has no target column")
         n = self.t.size
         for name, arr in [(c, getattr(self, c)) for c in REQUIRED_COLUMNS] + [
-                (TARGET_PREFIX + j, v) for j, v in targets.items()] + list(measured.items()):
+                (TARGET_PREFIX + j, v) for j, v in targets.items()] + list(measured.items()) + list(
+                signals.items()):
             if arr.size != n:
                 raise ValueError(f"Demonstration: column {name!r} has {arr.size} rows, "
                                  f"t has {n}")
         object.__setattr__(self, "targets", targets)
         object.__setattr__(self, "measured", measured)
+        object.__setattr__(self, "signals", signals)
 
     def __len__(self) -> int:
         return int(self.t.size)
@@ -153,6 +167,7 @@ class Demonstration:
             cols.append((TARGET_PREFIX + j, v))
             if j in self.measured:
                 cols.append((j, self.measured[j]))
+        cols += list(self.signals.items())
         return cols
 
     def slice(self, start: int | None = None, stop: int | None = None) -> Demonstration:
@@ -160,7 +175,8 @@ class Demonstration:
         s = slice(start, stop)
         return Demonstration(self.t[s], self.emg_diff[s], self.elbow[s], self.elbow_vel[s],
                              {j: v[s] for j, v in self.targets.items()},
-                             {j: v[s] for j, v in self.measured.items()}, self.source)
+                             {j: v[s] for j, v in self.measured.items()}, self.source,
+                             {k: v[s] for k, v in self.signals.items()})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -329,6 +345,7 @@ def read_csv(
     limits: Mapping[str, tuple[float, float]] | None = None,
     tick_s: float | None = None,
     velocity_bounds: Mapping[str, float] | None = None,
+    signals: Sequence[str] = (),
 ) -> Demonstration:
     """Read and validate a demonstration CSV.
 
@@ -337,7 +354,9 @@ def read_csv(
     learned joints' targets and measured angles and (key ``"elbow"``) the elbow column.
     ``tick_s``: the expected tick; any time step outside [0.5, 1.5]·tick_s is an error.
     ``velocity_bounds``: joint → bound rad/s (key ``"elbow"``: the ``elbow_vel`` column).
-    The ranges and margins are in the module docstring. Every problem in the file raises
+    ``signals``: extra columns to read (module docstring), each required except a ``J_vel``
+    whose ``J`` is requested too. The ranges and margins are in the module docstring. Every
+    problem in the file raises
     :class:`DemonstrationError`; malformed ``limits`` or bounds raise ValueError.
     """
     p = Path(path)
@@ -348,15 +367,17 @@ def read_csv(
     for name in required:
         if name not in index:
             _fail(p, name, header_line, f"missing required column (header: {', '.join(header)})")
+    extra = _signal_columns(p, header, header_line, index, signals)
     measured_names = [j for j in joints if j in index]
     # Validate in file column order so the first problem reported is the leftmost.
-    wanted = sorted(required + measured_names, key=lambda n: index[n])
+    wanted = sorted(required + measured_names + extra, key=lambda n: index[n])
 
     def build(values: Mapping[str, np.ndarray]) -> Demonstration:
         return Demonstration(
             values["t"], values["emg_diff"], values["elbow"], values["elbow_vel"],
             {j: values[TARGET_PREFIX + j] for j in joints},
-            {j: values[j] for j in measured_names}, str(p))
+            {j: values[j] for j in measured_names}, str(p),
+            _with_velocities(values, signals, extra))
 
     # Fast path: numpy's C parser for a clean all-numeric table. Any problem at all (a parse
     # failure, or a validation error whose line must be named) is left to the slow path.
@@ -371,6 +392,33 @@ def read_csv(
     _check_values(p, [(n, values[n]) for n in wanted], line_arr, joints, limits,
                   velocity_bounds, tick_s)
     return build(values)
+
+
+def _signal_columns(p: Path, header: Sequence[str], header_line: int, index: Mapping[str, int],
+                    signals: Sequence[str]) -> list[str]:
+    """The extra columns present and requested; a missing required one is an error."""
+    out: list[str] = []
+    for name in signals:
+        if name in index:
+            out.append(name)
+        elif not (name.endswith("_vel") and name[:-4] in signals):
+            _fail(p, name, header_line, "missing column, needed by a learner's inputs "
+                  f"(policy.learners.*.inputs; header: {', '.join(header)})")
+    return out
+
+
+def _with_velocities(values: Mapping[str, np.ndarray], signals: Sequence[str],
+                     present: Sequence[str]) -> dict[str, np.ndarray]:
+    """The extra columns, with a requested but absent ``J_vel`` made from ``J``."""
+    out = {n: values[n] for n in present}
+    t = values["t"]
+    for name in signals:
+        if name not in out:
+            angle = values[name[:-4]]
+            vel = np.zeros_like(angle)
+            vel[1:] = np.diff(angle) / np.diff(t)
+            out[name] = vel
+    return {n: out[n] for n in signals}
 
 
 def _column_index(p: Path, header: Sequence[str], header_line: int) -> dict[str, int]:

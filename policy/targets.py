@@ -23,6 +23,7 @@ given per sensor, shape (T, k), is averaged; any non-finite sensor invalidates t
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -30,7 +31,7 @@ from types import MappingProxyType
 
 import numpy as np
 
-__all__ = ["TARGET_JOINTS", "TargetMap"]
+__all__ = ["TARGET_JOINTS", "Schedule", "TargetMap"]
 
 #: The joints a training-arm pose gives targets for, in this order.
 TARGET_JOINTS = ("wrist_flex", "wrist_rot", "hand")
@@ -175,3 +176,36 @@ class TargetMap:
                     / (self.hand_closed_rad - self.hand_open_rad))
             out["finger_flexion"] = frac * self.finger_closed_rad
         return out
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """A scripted target (for tests and research rigs): piecewise-linear through the points
+    ``(times[i], values[i])`` [s, rad], repeating with period ``times[-1]`` when that is > 0
+    (a single point is a constant). Times start at 0 and strictly increase."""
+
+    times: tuple[float, ...]
+    values: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        t = tuple(float(v) for v in self.times)
+        v = tuple(float(x) for x in self.values)
+        if not t or len(t) != len(v):
+            raise ValueError(f"Schedule: needs as many values as times (at least one), got "
+                             f"{len(t)} times and {len(v)} values")
+        if t[0] != 0.0 or any(b <= a for a, b in itertools.pairwise(t)):
+            raise ValueError(f"Schedule.times: must start at 0 and strictly increase, got {t}")
+        if not all(math.isfinite(x) for x in t + v):
+            raise ValueError("Schedule: times and values must be finite")
+        object.__setattr__(self, "times", t)
+        object.__setattr__(self, "values", v)
+
+    def at(self, t: np.ndarray | float) -> np.ndarray | float:
+        """The target at clock time ``t`` [s] (NaN stays NaN)."""
+        x = np.asarray(t, dtype=np.float64)
+        period = self.times[-1]
+        if period > 0:
+            x = np.mod(x, period)
+        out = np.interp(x, self.times, self.values)
+        out = np.where(np.isfinite(x), out, np.nan)
+        return float(out) if np.ndim(t) == 0 else out

@@ -2,9 +2,11 @@
 
 The replay runs at the learning tick (40 ms by default). Each learner's joint is simulated: the
 held velocity is integrated over the tick, clamped to the joint's velocity bound and position
-limits, starting at the demonstration's first target. The rest of each learner's state comes
-from the recording: `<emg_diff, elbow, elbow_vel, theta_j>`, normalised to [0, 1] by
-`StateSpace`. Reward `r_j = -|target_j - theta_j|` after the tick.
+limits, starting at the demonstration's first target. Each learner's state and reward follow its
+layout (`policy.state_layout`; `policy.replay_inputs` builds the states): by default the paper's
+`<emg_diff, elbow, elbow_vel, theta_j>`, normalised to [0, 1] by `StateSpace`, and reward
+`r_j = -|target_j - theta_j|` after the tick. Every joint moves before any learner reads its
+state, so a learner may see the other learned joints (of its own run) where they now are.
 
 Action hold: a new action `a ~ N(mu, sigma^2)` is drawn on its own clock every
 `action_hold_s` (75 ms), from the policy at the most recent tick's state, and persists until
@@ -28,7 +30,6 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
 
 import numba as nb
 import numpy as np
@@ -36,35 +37,12 @@ import numpy as np
 from policy.acrl import AcrlParams, LearnerBank, step_one
 from policy.demonstration import Demonstration
 from policy.reactive import reactive_velocity
-from policy.tiles import TileCoder, encode_into, finish_into, prefix_hash_many
+from policy.replay_inputs import KIND_ANGLE, KIND_RECORDED, replay_inputs
+from policy.state_layout import StateSpace, joint_signal
+from policy.tiles import TileCoder, encode_into, finish_into
 
-
-@dataclass(frozen=True)
-class StateSpace:
-    """Ranges that map the learner's raw state to [0, 1] for the tile coder."""
-
-    elbow: tuple[float, float]
-    elbow_velocity: float
-    joints: Mapping[str, tuple[float, float]]
-    emg: tuple[float, float] = (-1.0, 1.0)
-
-    def fixed_inputs(self, emg_diff: np.ndarray, elbow: np.ndarray,
-                     elbow_vel: np.ndarray) -> np.ndarray:
-        """(T, 3) normalised <emg_diff, elbow, elbow_vel>, clipped to [0, 1]; a value that is
-        not finite (a missed reading) sits mid-range, 0.5. The replay and the daemon's
-        per-tick state both come from here."""
-        out = np.empty((len(emg_diff), 3))
-        out[:, 0] = (np.asarray(emg_diff) - self.emg[0]) / (self.emg[1] - self.emg[0])
-        out[:, 1] = (np.asarray(elbow) - self.elbow[0]) / (self.elbow[1] - self.elbow[0])
-        out[:, 2] = (np.asarray(elbow_vel) + self.elbow_velocity) / (2 * self.elbow_velocity)
-        out[~np.isfinite(out)] = 0.5
-        np.clip(out, 0.0, 1.0, out=out)
-        return out
-
-    def describe(self) -> dict[str, Any]:
-        return {"emg": list(self.emg), "elbow": list(self.elbow),
-                "elbow_velocity": [-self.elbow_velocity, self.elbow_velocity],
-                "joints": {k: list(v) for k, v in self.joints.items()}}
+__all__ = ["Replay", "ReplayResult", "ReplayState", "StateSpace", "TrainingResult",
+           "reactive_replay", "train", "warm_up", "window_stats"]
 
 
 @dataclass
@@ -80,24 +58,80 @@ class ReplayState:
     features: np.ndarray
     mu: np.ndarray
     sigma: np.ndarray
+    action_prev: np.ndarray  # the action in force at the end of the previous tick (jerk term)
+
+
+@nb.njit(inline="always")
+def _reward(w: np.ndarray, err: float, vel_err: float, effort: float, jerk: float) -> float:
+    # Terms of weight 0 are skipped, so the default (1, 0, 0, 0) is exactly -err.
+    r = 0.0
+    if w[0] != 0.0:
+        r += w[0] * err
+    if w[1] != 0.0:
+        r += w[1] * vel_err
+    if w[2] != 0.0:
+        r += w[2] * effort
+    if w[3] != 0.0:
+        r += w[3] * jerk
+    return -r
+
+
+@nb.njit(inline="always")
+def _move_all(pos: np.ndarray, p_old: np.ndarray, action: np.ndarray, act_mu: np.ndarray,
+              act_sigma: np.ndarray, mu: np.ndarray, sigma: np.ndarray, noise: np.ndarray,
+              greedy: bool, draw: bool, seg1: float, dt: float, lo: np.ndarray,
+              hi: np.ndarray, bound: np.ndarray) -> None:
+    """Every simulated joint over one tick: the held action, then (`draw`) a new one."""
+    for k in range(pos.shape[0]):
+        p = pos[k]
+        p_old[k] = p
+        va = min(max(action[k], -bound[k]), bound[k])
+        p = min(max(p + va * seg1, lo[k]), hi[k])
+        if draw:
+            a_new = mu[k] if greedy else mu[k] + sigma[k] * noise[k]
+            action[k] = a_new
+            act_mu[k] = mu[k]
+            act_sigma[k] = sigma[k]
+            vb = min(max(a_new, -bound[k]), bound[k])
+            p = min(max(p + vb * (dt - seg1), lo[k]), hi[k])
+        pos[k] = p
+
+
+@nb.njit(inline="always")
+def _rest_inputs(j: int, base: int, row: int, m: int, rec: np.ndarray, rkind: np.ndarray,
+                 ridx: np.ndarray, rlo: np.ndarray, rhi: np.ndarray, pos: np.ndarray,
+                 p_old: np.ndarray, dt: float, x_rest: np.ndarray) -> None:
+    """The inputs after the prefix of joint j's learner in the run starting at `base`."""
+    for d in range(m):
+        kind = rkind[j, d]
+        q = ridx[j, d]
+        if kind == KIND_RECORDED:
+            x_rest[d] = rec[row, q]
+        elif kind == KIND_ANGLE:
+            x_rest[d] = (pos[base + q] - rlo[j, d]) / (rhi[j, d] - rlo[j, d])
+        else:
+            v = (pos[base + q] - p_old[base + q]) / dt
+            x_rest[d] = (v - rlo[j, d]) / (rhi[j, d] - rlo[j, d])
 
 
 @nb.njit(cache=True)
-def _replay(fixed: np.ndarray, prefix: np.ndarray, targets: np.ndarray, lo: np.ndarray,
+def _replay(prefix: np.ndarray, pid: np.ndarray, n_pre: np.ndarray, rec: np.ndarray,
+            n_rest: np.ndarray, rkind: np.ndarray, ridx: np.ndarray, rlo: np.ndarray,
+            rhi: np.ndarray, rw: np.ndarray, n_j: int, targets: np.ndarray, lo: np.ndarray,
             hi: np.ndarray, bound: np.ndarray, dt: float, hold: float, n_ticks: int,
             st_row: np.ndarray, st_hold: np.ndarray, pos: np.ndarray, action: np.ndarray,
-            act_mu: np.ndarray, act_sigma: np.ndarray, feats: np.ndarray, mu: np.ndarray,
-            sigma: np.ndarray, noise: np.ndarray, learn: bool, greedy: bool,
-            offsets: np.ndarray, scale: np.ndarray, starts: np.ndarray, seed: np.uint64,
-            data: np.ndarray, scal: np.ndarray, live_idx: np.ndarray, live_n: np.ndarray,
-            live_flag: np.ndarray, hp: np.ndarray, out_err: np.ndarray,
-            out_pos: np.ndarray) -> None:
-    n_rows = fixed.shape[0]
+            act_mu: np.ndarray, act_sigma: np.ndarray, act_prev: np.ndarray, feats: np.ndarray,
+            mu: np.ndarray, sigma: np.ndarray, noise: np.ndarray, learn: bool, greedy: bool,
+            offsets: np.ndarray, scale: np.ndarray, starts: np.ndarray, data: np.ndarray,
+            scal: np.ndarray, live_idx: np.ndarray, live_n: np.ndarray, live_flag: np.ndarray,
+            hp: np.ndarray, out_err: np.ndarray, out_pos: np.ndarray) -> None:
+    n_rows = targets.shape[0]
     n_l = pos.shape[0]
     row = st_row[0]
     hold_left = st_hold[0]
-    x_last = np.empty(1)
+    x_rest = np.empty(rkind.shape[1])
     x_new = np.empty(feats.shape[1], dtype=np.int64)
+    p_old = np.empty(n_l)
     for i in range(n_ticks):
         # Does a new action get drawn inside this tick?
         draw = hold_left < dt - 1e-9
@@ -105,29 +139,31 @@ def _replay(fixed: np.ndarray, prefix: np.ndarray, targets: np.ndarray, lo: np.n
         nxt = row + 1
         if nxt == n_rows:
             nxt = 0
+        # Every joint moves first: a learner's state may hold the other learners' joints.
+        _move_all(pos, p_old, action, act_mu, act_sigma, mu, sigma, noise[i], greedy, draw,
+                  seg1, dt, lo, hi, bound)
         for k in range(n_l):
-            a_old = action[k]
+            j = k % n_j
+            base = k - j
             p = pos[k]
-            va = min(max(a_old, -bound[k]), bound[k])
-            p = min(max(p + va * seg1, lo[k]), hi[k])
-            if draw:
-                a_new = mu[k] if greedy else mu[k] + sigma[k] * noise[i, k]
-                action[k] = a_new
-                act_mu[k] = mu[k]
-                act_sigma[k] = sigma[k]
-                vb = min(max(a_new, -bound[k]), bound[k])
-                p = min(max(p + vb * (dt - seg1), lo[k]), hi[k])
-            pos[k] = p
             err = abs(targets[nxt, k] - p)
             out_err[i, k] = err
             out_pos[i, k] = p
-            # The recorded inputs' share of the hash was computed once per row (`prefix`).
-            x_last[0] = (p - lo[k]) / (hi[k] - lo[k])
-            finish_into(prefix[nxt], x_last, 3, offsets, scale, starts, x_new)
-            mu[k], sigma[k] = step_one(k, feats[k], x_new, learn, -err, action[k], act_mu[k],
+            # The leading recorded inputs' share of the hash was computed once per row.
+            m = n_rest[j]
+            _rest_inputs(j, base, nxt, m, rec, rkind, ridx, rlo, rhi, pos, p_old, dt, x_rest)
+            finish_into(prefix[pid[j], nxt], x_rest[:m], n_pre[j], offsets, scale, starts,
+                        x_new)
+            vel_err = 0.0
+            if rw[j, 1] != 0.0:
+                vel_err = abs((targets[nxt, k] - targets[row, k]) - (p - p_old[k])) / dt
+            jerk = abs(action[k] - act_prev[k]) if draw else 0.0
+            r = _reward(rw[j], err, vel_err, abs(action[k]), jerk)
+            mu[k], sigma[k] = step_one(k, feats[k], x_new, learn, r, action[k], act_mu[k],
                                        act_sigma[k], data, scal, live_idx, live_n, live_flag, hp)
             for q in range(x_new.shape[0]):
                 feats[k, q] = x_new[q]
+            act_prev[k] = action[k]
         hold_left = hold - (dt - seg1) if draw else hold_left - dt
         row = nxt
     st_row[0] = row
@@ -167,12 +203,8 @@ class Replay:
         n_l = self.runs * len(self.joints)
         if self.bank.n_learners != n_l:
             raise ValueError(f"bank has {self.bank.n_learners} learners, expected {n_l}")
-        self._fixed = self.space.fixed_inputs(self.demo.emg_diff, self.demo.elbow,
-                                              self.demo.elbow_vel)
+        self._inputs = replay_inputs(self.demo, self.joints, self.space, self.coder)
         cols = [np.asarray(self.demo.targets[j], dtype=np.float64) for j in self.joints]
-        offsets, scale, _, seed = self.coder.tables
-        self._prefix = np.empty((len(self._fixed), self.coder.n_tilings), dtype=np.uint64)
-        prefix_hash_many(self._fixed, offsets, scale, seed, self._prefix)
         self._targets = np.ascontiguousarray(np.tile(np.stack(cols, axis=1), (1, self.runs)))
         lim = [self.space.joints[j] for j in self.joints] * self.runs
         self._lo = np.array([a for a, _ in lim])
@@ -185,21 +217,33 @@ class Replay:
     def n_learners(self) -> int:
         return self.bank.n_learners
 
+    def _first_state(self, k: int, pos: np.ndarray) -> np.ndarray:
+        """Learner k's inputs at row 0, its run's joints at `pos`, standing still."""
+        n_j = len(self.joints)
+        j, base = k % n_j, k - k % n_j
+        inp = self._inputs
+        lay = self.space.layout(self.joints[j])
+        x = inp.row0[j, :len(lay.inputs)].copy()
+        for d, spec in enumerate(lay.inputs):
+            js = joint_signal(spec.signal)
+            if js is not None and js[0] in self.joints:
+                q = base + list(self.joints).index(js[0])
+                v = 0.0 if js[1] else pos[q]
+                x[d] = (v - spec.lo) / (spec.hi - spec.lo)
+        return x
+
     def reset(self, greedy: bool = False) -> None:
         """Put every joint at the first target and draw the first action."""
         n_l = self.n_learners
         pos = np.clip(self._targets[0].copy(), self._lo, self._hi)
         feats = np.empty((n_l, self.coder.n_active), dtype=np.int64)
         offsets, scale, starts, seed = self.coder.tables
-        x = np.empty(4)
-        x[:3] = self._fixed[0]
         for k in range(n_l):
-            x[3] = (pos[k] - self._lo[k]) / (self._hi[k] - self._lo[k])
-            encode_into(x, offsets, scale, starts, seed, feats[k])
+            encode_into(self._first_state(k, pos), offsets, scale, starts, seed, feats[k])
         mu, sigma = self.bank.policy(feats, self.params)
         action = mu.copy() if greedy else mu + sigma * self._rng.standard_normal(n_l)
         self.state = ReplayState(0, self.hold_s, pos, action, mu.copy(), sigma.copy(), feats,
-                                 mu, sigma)
+                                 mu, sigma, action.copy())
 
     def run(self, n_ticks: int, learn: bool = True, greedy: bool = False) -> ReplayResult:
         s = self.state
@@ -211,13 +255,13 @@ class Replay:
         pos = np.empty((n_ticks, self.n_learners))
         row = np.array([s.row], dtype=np.int64)
         hold = np.array([s.hold_left])
-        offsets, scale, starts, seed = self.coder.tables
-        _replay(self._fixed, self._prefix, self._targets, self._lo, self._hi, self._bound,
-                self.tick_s,
+        offsets, scale, starts, _ = self.coder.tables
+        i = self._inputs
+        _replay(i.prefix, i.pid, i.n_pre, i.rec, i.n_rest, i.kind, i.idx, i.lo, i.hi, i.reward,
+                len(self.joints), self._targets, self._lo, self._hi, self._bound, self.tick_s,
                 self.hold_s, n_ticks, row, hold, s.pos, s.action, s.action_mu, s.action_sigma,
-                s.features, s.mu, s.sigma,
-                noise, learn, greedy, offsets, scale, starts, seed, b.data, b.scal, b.live_idx,
-                b.live_n, b.live_flag, p.vector(), err, pos)
+                s.action_prev, s.features, s.mu, s.sigma, noise, learn, greedy, offsets, scale,
+                starts, b.data, b.scal, b.live_idx, b.live_n, b.live_flag, p.vector(), err, pos)
         s.row = int(row[0])
         s.hold_left = float(hold[0])
         return ReplayResult(err, pos)

@@ -19,6 +19,7 @@ from typing import Any
 
 from daemon.app.commands import (
     calibrate,
+    compare,
     dashboard,
     demo,
     evaluate,
@@ -33,8 +34,8 @@ from daemon.app.commands.common import EXIT_RUNTIME, EXIT_USAGE, Parser, UsageEr
 from daemon.config import ConfigError
 
 # In the order `bento-lfd --help` lists them.
-COMMANDS = (demo, run, train, evaluate, export, probe, simulate, calibrate, status,
-            dashboard)
+COMMANDS = (demo, run, train, evaluate, compare, export, probe, simulate, calibrate,
+            status, dashboard)
 
 # A reader that closed stdout early (`bento-lfd evaluate | head`) ends the command quietly
 # with the status a shell shows for a Unix tool killed by SIGPIPE (128 + 13): not 0, since

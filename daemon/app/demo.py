@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from daemon.app.commands.common import with_scheduled_targets
 from daemon.app.demo_report import (
     DemoResult,
     PhaseTimes,
@@ -50,7 +51,11 @@ from daemon.core import learners
 from daemon.core.controller import Mode
 from daemon.core.runtime import Daemon
 from daemon.core.startup import RunOptions
-from daemon.recording.export import demonstration_checks, demonstration_from_recording
+from daemon.recording.export import (
+    demonstration_checks,
+    demonstration_from_recording,
+    signal_needs,
+)
 from policy.demonstration import Demonstration
 from policy.emg_calibration import load_calibration, save_calibration
 from policy.training import Replay, TrainingResult, reactive_replay, train, warm_up
@@ -98,12 +103,14 @@ class _Session:
     simulators: dict[str, dict[str, Any]] = field(default_factory=dict)  # phase → process
 
     def demonstration(self, recording: Path) -> tuple[Demonstration, Any]:
-        """The tick-rate table of a recording, and the export's report on it."""
+        """The tick-rate table of a recording (what the configured learners read), and the
+        export's report on it."""
         limits, bounds = demonstration_checks(self.cfg, self.setup.joints)
-        return demonstration_from_recording(recording, self.setup.joints,
-                                            tick_s=self.setup.tick_s, limits=limits,
-                                            velocity_bounds=bounds,
-                                            min_episode_s=self.cfg.training.min_episode_s)
+        demo, report = demonstration_from_recording(
+            recording, self.setup.joints, tick_s=self.setup.tick_s, limits=limits,
+            velocity_bounds=bounds, min_episode_s=self.cfg.training.min_episode_s,
+            signals=signal_needs(self.setup.space, self.setup.joints))
+        return with_scheduled_targets(demo, self.setup), report
 
 
 async def _run_phase(s: _Session, phase: str, seed: int, options: RunOptions, seconds: float,

@@ -23,7 +23,8 @@ class PlotUnavailable(RuntimeError):
     pass
 
 
-def _pyplot():  # type: ignore[no-untyped-def]
+def pyplot():  # type: ignore[no-untyped-def]
+    """matplotlib.pyplot on the file-only Agg backend, or PlotUnavailable."""
     try:
         import matplotlib
     except ImportError:
@@ -40,7 +41,7 @@ def _title(joint: str) -> str:
 
 def plot_trajectories(ev: Evaluation, path: str | Path, title: str = "") -> None:
     """Target and achieved angle per joint: learned (greedy) policy beside the reactive baseline."""
-    plt = _pyplot()
+    plt = pyplot()
     n = len(ev.joints)
     fig, axes = plt.subplots(n, 1, figsize=(10, 2.6 * n + 0.6), sharex=True, squeeze=False)
     summary = ev.summary()
@@ -69,7 +70,7 @@ def plot_learning_curve(curve: np.ndarray, window_s: float, joints: Sequence[str
 
     `curve` is (windows, joints, 4) = mean, q1, median, q3 (as `policy.training.window_stats`).
     """
-    plt = _pyplot()
+    plt = pyplot()
     n = len(joints)
     fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 3.6), sharey=True, squeeze=False)
     ends = (np.arange(curve.shape[0]) + 1) * window_s
@@ -100,7 +101,7 @@ def plot_demo_trajectories(demo: Any, training: Any, test: Any, joints: Sequence
                            span_s: float = 40.0) -> None:
     """Fig. 5 style: target and achieved angle early in training, late in training, and when
     deployed on a fresh performance."""
-    plt = _pyplot()
+    plt = pyplot()
     traj = training.trajectory
     n_rows = len(demo.t)
     ticks = traj.positions.shape[0]

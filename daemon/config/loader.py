@@ -14,7 +14,14 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, get_args, get_origin, get_type_hints
 
-from daemon.config.schema import Config, toml_name, type_name
+from daemon.config.schema import (
+    LEARNABLE_JOINTS,
+    SIGNALS,
+    Config,
+    LearnerConfig,
+    toml_name,
+    type_name,
+)
 from daemon.devices import registry
 
 #: A configuration file is a few kB.
@@ -147,6 +154,80 @@ def _policy_rules(cfg: Config) -> None:
                           f"({p.sigma_min}), got {p.normalised_sigma_max}")
 
 
+#: Signals with no default range: a learner that takes one must declare its range.
+NO_DEFAULT_RANGE = ("movement_time",)
+
+
+def _inputs_rules(lc: LearnerConfig, key: str) -> None:
+    if not lc.inputs:
+        raise ConfigError(f"{key}.inputs: must list at least one signal (known: "
+                          f"{', '.join(SIGNALS)})")
+    seen: set[str] = set()
+    for i, name in enumerate(lc.inputs):
+        if name not in SIGNALS:
+            raise ConfigError(f"{key}.inputs[{i}]: unknown signal {name!r} (known: "
+                              f"{', '.join(SIGNALS)})")
+        if name in seen:
+            raise ConfigError(f"{key}.inputs[{i}]: {name!r} is listed twice")
+        seen.add(name)
+
+
+def _ranges_rules(lc: LearnerConfig, key: str) -> None:
+    for name in SIGNALS:
+        r = getattr(lc.ranges, name)
+        if r and not (len(r) == 2 and r[0] < r[1]):
+            raise ConfigError(f"{key}.ranges.{name}: must be [lo, hi] with lo < hi (or [] "
+                              f"for the default range), got {r}")
+    for i, name in enumerate(lc.inputs):
+        if name in NO_DEFAULT_RANGE and not getattr(lc.ranges, name):
+            raise ConfigError(f"{key}.ranges.{name}: {name!r} is an input ({key}.inputs[{i}]) "
+                              f"and has no default range: declare one, e.g. "
+                              f"ranges.{name} = [0.0, 4.0]")
+
+
+def _schedule_rules(cfg: Config, joint: str, lc: LearnerConfig, key: str) -> None:
+    times, values = lc.schedule_s, lc.schedule_rad
+    if not times:
+        raise ConfigError(f"{key}.schedule_s: target = \"schedule\" needs the schedule's "
+                          f"times (s) and schedule_rad its angles (rad)")
+    if len(values) != len(times):
+        raise ConfigError(f"{key}.schedule_rad: must have one angle per time in schedule_s "
+                          f"({len(times)}), got {len(values)}")
+    if times[0] != 0.0:
+        raise ConfigError(f"{key}.schedule_s[0]: the schedule must start at 0 s, got "
+                          f"{times[0]}")
+    for i in range(1, len(times)):
+        if not times[i] > times[i - 1]:
+            raise ConfigError(f"{key}.schedule_s[{i}]: times must be strictly increasing, "
+                              f"got {times[i]} after {times[i - 1]}")
+    lo, hi = cfg.joint_limits(joint)
+    for i, v in enumerate(values):
+        if not lo <= v <= hi:
+            raise ConfigError(f"{key}.schedule_rad[{i}]: {v} is outside {joint}'s limits "
+                              f"[{lo}, {hi}] (arm.joints.{joint})")
+
+
+def _learner_rules(cfg: Config) -> None:
+    """What each learner sees, its ranges, and (when it learns) its target and reward."""
+    p = cfg.policy
+    for joint in LEARNABLE_JOINTS:
+        lc, key = p.learners.get(joint), f"policy.learners.{joint}"
+        _inputs_rules(lc, key)
+        _ranges_rules(lc, key)
+        if joint not in p.joints:
+            continue
+        if not lc.target:
+            raise ConfigError(f"{key}.target: {joint} is learned (policy.joints) but has no "
+                              f"target source: set it to \"wrist_pitch\", \"wrist_roll\", "
+                              f"\"fingers\" or \"schedule\"")
+        if lc.target == "schedule":
+            _schedule_rules(cfg, joint, lc, key)
+        w = lc.reward
+        if not (w.angle or w.velocity or w.effort or w.jerk):
+            raise ConfigError(f"{key}.reward: every weight is 0: the learner would have "
+                              f"nothing to learn from")
+
+
 def _arm_rules(cfg: Config) -> None:
     if cfg.arm.temperature_warning_c >= cfg.arm.temperature_error_c:
         raise ConfigError(f"arm.temperature_warning_c: must be below temperature_error_c "
@@ -188,8 +269,8 @@ def _training_rules(cfg: Config) -> None:
 
 #: The rules across keys, in the order they are checked (the first broken one is reported).
 RULES: tuple[Callable[[Config], None], ...] = (
-    _daemon_rules, _joint_rules, _safety_rules, _driver_rules, _policy_rules, _arm_rules,
-    _emg_rules, _targets_rules, _training_rules)
+    _daemon_rules, _joint_rules, _safety_rules, _driver_rules, _policy_rules, _learner_rules,
+    _arm_rules, _emg_rules, _targets_rules, _training_rules)
 
 
 def _validate(cfg: Config) -> None:
@@ -254,4 +335,5 @@ def to_mapping(cfg: Config) -> dict[str, Any]:
     return conv(cfg)
 
 
-__all__ = ["MAX_FILE_BYTES", "RULES", "ConfigError", "from_mapping", "load", "to_mapping"]
+__all__ = ["MAX_FILE_BYTES", "NO_DEFAULT_RANGE", "RULES", "ConfigError", "from_mapping", "load",
+           "to_mapping"]

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, get_args, get_origin
 
@@ -235,6 +236,106 @@ class TargetsConfig:
     hand_closed_rad: float = opt(4.2, "hand joint angle for a closed hand", "rad")
 
 
+#: The arm's joints that can learn (the elbow is under the user's EMG control).
+LEARNABLE_JOINTS = ("shoulder", "wrist_rot", "wrist_flex", "hand")
+#: Where a learned joint's target comes from: "" none; the training arm's wrist pitch (the
+#: wrist_flex map), wrist roll (the wrist_rot mirror) or finger flexion (the hand map), each
+#: clamped to the learned joint's limits; or a scripted schedule.
+TARGET_SOURCES = ("", "wrist_pitch", "wrist_roll", "fingers", "schedule")
+SCHEDULE_CLOCKS = ("session", "movement")
+
+
+def _range(what: str, default: str) -> str:
+    return f"[lo, hi] of {what} for the tile coder; []: {default}"
+
+
+@dataclass(frozen=True)
+class RangesConfig:
+    """One [lo, hi] per named signal (the field names are the signal vocabulary)."""
+
+    emg_diff: list[float] = opt([], _range("the EMG difference", "[-1, 1]"), "")
+    emg_biceps: list[float] = opt([], _range("the normalised biceps level", "[0, 1]"), "")
+    emg_triceps: list[float] = opt([], _range("the normalised triceps level", "[0, 1]"), "")
+    wrist_roll: list[float] = opt([], _range("the training-wrist roll", "the roll that the "
+                                             "wrist_rot mirror maps onto wrist_rot's limits"),
+                                  "rad")
+    movement_time: list[float] = opt([], _range("the time since the movement began",
+                                                "none, it must be declared when it is an "
+                                                "input"), "s")
+    shoulder: list[float] = opt([], _range("the shoulder angle", "its limits"), "rad")
+    shoulder_vel: list[float] = opt([], _range("the shoulder velocity", "+-its bound"), "rad/s")
+    elbow: list[float] = opt([], _range("the elbow angle", "its limits"), "rad")
+    elbow_vel: list[float] = opt([], _range("the elbow velocity", "+-its bound"), "rad/s")
+    wrist_rot: list[float] = opt([], _range("the wrist_rot angle", "its limits"), "rad")
+    wrist_rot_vel: list[float] = opt([], _range("the wrist_rot velocity", "+-its bound"), "rad/s")
+    wrist_flex: list[float] = opt([], _range("the wrist_flex angle", "its limits"), "rad")
+    wrist_flex_vel: list[float] = opt([], _range("the wrist_flex velocity", "+-its bound"), "rad/s")
+    hand: list[float] = opt([], _range("the hand angle", "its limits"), "rad")
+    hand_vel: list[float] = opt([], _range("the hand velocity", "+-its bound"), "rad/s")
+
+
+#: Every signal a learner can take as an input (README, "Research").
+SIGNALS = tuple(f.name for f in dataclasses.fields(RangesConfig))
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """r = -(angle |target - angle| + velocity |target vel - vel| + effort |a| + jerk |a - a'|)"""
+
+    angle: float = opt(1.0, "weight of |target - angle| after the tick (the paper's reward)",
+                       "1/rad", non_negative)
+    velocity: float = opt(0.0, "weight of |target velocity - joint velocity| over the tick "
+                          "(target velocity: the target's change since the previous tick / "
+                          "tick)", "s/rad", non_negative)
+    effort: float = opt(0.0, "weight of |held action|", "s/rad", non_negative)
+    jerk: float = opt(0.0, "weight of |held action - the previous tick's held action|",
+                      "s/rad", non_negative)
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    target: str = opt("", "target source when this joint is learned: wrist_pitch, wrist_roll, "
+                      "fingers (the training arm through [targets], clamped to this joint's "
+                      "limits), schedule, or \"\" (none)", "", one_of(*TARGET_SOURCES))
+    inputs: list[str] = opt([], "the learner's inputs, named signals (README, \"Research\")")
+    schedule_s: list[float] = opt([], "target = \"schedule\": the times of the scripted "
+                                  "target, first 0, strictly increasing (repeats with period "
+                                  "the last time)", "s")
+    schedule_rad: list[float] = opt([], "target = \"schedule\": the joint angle at each time "
+                                    "(linear between; within the joint's limits)", "rad")
+    schedule_clock: str = opt("session", "the schedule's clock: session (since the "
+                              "demonstration or mode began) or movement (movement_time)", "",
+                              one_of(*SCHEDULE_CLOCKS))
+    ranges: RangesConfig = field(default_factory=RangesConfig, metadata={
+        "doc": "per-signal input ranges", "unit": "", "check": None})
+    reward: RewardConfig = field(default_factory=RewardConfig, metadata={
+        "doc": "reward term weights", "unit": "", "check": None})
+
+
+def _paper_learner(joint: str, target: str) -> Callable[[], LearnerConfig]:
+    # The paper's state <emg_diff, elbow, elbow_vel, own angle> and the joint's target source.
+    return lambda: LearnerConfig(target=target, inputs=["emg_diff", "elbow", "elbow_vel", joint])
+
+
+_TABLE = {"doc": "", "unit": "", "check": None}
+
+
+@dataclass(frozen=True)
+class LearnersConfig:
+    shoulder: LearnerConfig = field(default_factory=_paper_learner("shoulder", ""),
+                                    metadata=_TABLE)
+    wrist_rot: LearnerConfig = field(default_factory=_paper_learner("wrist_rot", "wrist_roll"),
+                                     metadata=_TABLE)
+    wrist_flex: LearnerConfig = field(default_factory=_paper_learner("wrist_flex",
+                                                                     "wrist_pitch"),
+                                      metadata=_TABLE)
+    hand: LearnerConfig = field(default_factory=_paper_learner("hand", "fingers"),
+                                metadata=_TABLE)
+
+    def get(self, joint: str) -> LearnerConfig:
+        return getattr(self, joint)
+
+
 @dataclass(frozen=True)
 class PolicyConfig:
     joints: list[str] = opt(["wrist_flex", "wrist_rot", "hand"], "joints with an ACRL "
@@ -284,6 +385,11 @@ class PolicyConfig:
     checkpoint_s: float = opt(30.0, "while learning online, write the weights atomically this "
                               "often (what a crash or SIGKILL can lose); 0: only at shutdown",
                               "s", within(0.0, 3600.0))
+    movement_rest_s: float = opt(0.5, "movement_time: |EMG difference| at or below "
+                                 "elbow.deadband this long ends a movement (the next rise "
+                                 "begins a new one)", "s", within(0.0, 600.0))
+    learners: LearnersConfig = field(default_factory=LearnersConfig, metadata={
+        "doc": "what each learner sees and is rewarded for", "unit": "", "check": None})
 
 
 @dataclass(frozen=True)
@@ -373,8 +479,35 @@ def type_name(tp: Any) -> str:
         tp, getattr(tp, "__name__", str(tp)))
 
 
-__all__ = ["MAX_JOINT_VELOCITY", "MAX_MEMORY", "MAX_TEMPERATURE_C", "MIN_TICK_S",
-           "TAU_TWO_PI_TICKS", "ArmConfig", "Config", "DaemonConfig", "DashboardConfig",
-           "ElbowConfig", "EmgConfig", "GloveConfig", "JointConfig", "JointsConfig",
-           "LearningConfig", "PolicyConfig", "SafetyConfig", "TargetsConfig", "TrainingConfig",
-           "registered_driver", "toml_name", "type_name"]
+__all__ = [
+    "LEARNABLE_JOINTS",
+    "MAX_JOINT_VELOCITY",
+    "MAX_MEMORY",
+    "MAX_TEMPERATURE_C",
+    "MIN_TICK_S",
+    "SCHEDULE_CLOCKS",
+    "SIGNALS",
+    "TARGET_SOURCES",
+    "TAU_TWO_PI_TICKS",
+    "ArmConfig",
+    "Config",
+    "DaemonConfig",
+    "DashboardConfig",
+    "ElbowConfig",
+    "EmgConfig",
+    "GloveConfig",
+    "JointConfig",
+    "JointsConfig",
+    "LearnerConfig",
+    "LearnersConfig",
+    "LearningConfig",
+    "PolicyConfig",
+    "RangesConfig",
+    "RewardConfig",
+    "SafetyConfig",
+    "TargetsConfig",
+    "TrainingConfig",
+    "registered_driver",
+    "toml_name",
+    "type_name",
+]

@@ -14,12 +14,16 @@ states. Per tick (40 ms):
     teleoperated as in record mode (``learning.act = "teleoperate"``), or moved by the newest
     handed-over policy's mean actions (``"policy"``); nothing is updated here;
   - `learn`, with ``learning.learner = "online"`` (the paper's online ACRL): the learners' held
-    actions move the joints, and each learner is updated with reward `-|target - angle|`
-    whenever its target is known;
+    actions move the joints, and each learner is updated with its reward (by default the
+    paper's `-|target - angle|`; ``policy.learners.J.reward``) whenever its target is known;
   - `deploy` (Phase III): the learned policies' mean actions move the joints; with
     `policy.deploy_learning` the actions are sampled and learning continues where targets
     exist;
-* joints that nobody controls (the shoulder) are held.
+* joints that nobody controls (the shoulder unless it learns) are held.
+
+Each learner's state is built from its configured inputs (`daemon.core.inputs.LearnerState`)
+and its target from its configured source; the movement clock (``movement_time``) is updated
+every tick, in every mode, from the EMG difference.
 
 Actions are drawn on their own clock (the 75 ms action hold, `draw_actions`) from the policy
 at the latest tick's state, and paired in the update with the mean and sigma they were drawn
@@ -31,17 +35,19 @@ same computation.
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from daemon.config import Config
-from daemon.core.inputs import Inputs, LearnerState, learned_targets
+from daemon.core.inputs import Inputs, LearnerState, TargetSources, learned_targets
 from daemon.core.learners import LearnerSetup
 from daemon.core.safety import GateResult, SafetyGate
 from policy.acrl import LearnerBank
 from policy.emg import elbow_velocity
 from policy.reactive import reactive_velocity
+from policy.state_layout import MovementClock
 from policy.targets import TargetMap
 
 
@@ -90,7 +96,18 @@ class Controller:
         self.sigma = np.ones(n_l)
         self._x_prev: np.ndarray | None = None
         self._seen_prev = np.ones(n_l, dtype=bool)  # each learner's previous state was known
-        self._state = LearnerState(self.setup.space, self.setup.joints)
+        self._state = LearnerState(self.setup, self.names)
+        self._sources = TargetSources(self.setup, self.targets_map)
+        space = self.setup.space
+        self.movement = MovementClock(space.movement_threshold, space.movement_rest_s)
+        self.movement_t = 0.0
+        self._mode_t0 = math.nan      # the first tick of the current mode (schedules' clock)
+        w = np.stack([space.layout(j).reward.vector() for j in self.setup.joints])
+        self._w = w
+        # Only the paper's angle term: the reward is exactly -|target - angle| as before.
+        self._angle_only = bool((w[:, 0] == 1.0).all() and not w[:, 1:].any())
+        self._target_prev = np.full(n_l, np.nan)  # the previous tick's targets (velocity term)
+        self._action_prev = np.full(n_l, np.nan)  # the previous update's held action (jerk)
         self._have_action = False
         self.updates = 0
 
@@ -131,13 +148,18 @@ class Controller:
         self._x_prev = None
         self._have_action = False
         self.action[...] = 0.0
+        self._mode_t0 = math.nan
+        self._target_prev[...] = np.nan
+        self._action_prev[...] = np.nan
 
     # -- the tick ----------------------------------------------------------------------------
 
     def targets(self, inputs: Inputs, now: float) -> np.ndarray:
-        """Targets of the learned joints from the training arm, NaN where stale or unknown."""
-        return learned_targets(self.targets_map, self.setup.joints, inputs, now,
-                               self.cfg.safety.target_stale_s)
+        """Targets of the learned joints from their sources, NaN where stale or unknown."""
+        if math.isnan(self._mode_t0):
+            self._mode_t0 = now
+        return learned_targets(self._sources, inputs, now, self.cfg.safety.target_stale_s,
+                               now - self._mode_t0, self.movement_t)
 
     def tick(self, now: float, positions: np.ndarray, velocities: np.ndarray,
              arm_age_s: float, inputs: Inputs, faulted: bool, hold: bool = False) -> TickOutput:
@@ -145,6 +167,7 @@ class Controller:
         n = len(self.names)
         cmd = np.zeros(n)
         emg_age = now - inputs.emg_t
+        self.movement_t = self.movement.update(now, inputs.emg_diff)
         if hold:
             targets = self.targets(inputs, now)
             result = self.gate.gate(cmd, positions, arm_age_s=arm_age_s, emg_age_s=emg_age,
@@ -163,8 +186,8 @@ class Controller:
                                                     self._bounds, self.setup.tick_s), 0.0)
             cmd[self.learned] = act
         else:
-            learned = self._learn_and_act(positions, velocities, targets, arm_age_s, faulted,
-                                          inputs)
+            learned = self._learn_and_act(now, positions, velocities, targets, arm_age_s,
+                                          faulted, inputs)
             act = self.action.copy()
             # The policies' state includes the EMG: when it is stale, stop them too.
             emg_fresh = emg_age <= self.cfg.safety.emg_stale_s
@@ -174,7 +197,7 @@ class Controller:
         return TickOutput(cmd, result, targets, act, learned,
                           float(velocities[self.elbow]), emg_age)
 
-    def _learn_and_act(self, positions: np.ndarray, velocities: np.ndarray,
+    def _learn_and_act(self, now: float, positions: np.ndarray, velocities: np.ndarray,
                        targets: np.ndarray, arm_age_s: float, faulted: bool,
                        inputs: Inputs) -> bool:
         bank = self.bank
@@ -182,22 +205,23 @@ class Controller:
         if not (arm_age_s <= self.cfg.safety.arm_stale_s) or faulted:
             # No trustworthy state: nothing to learn from, and motion is stopped by the gate.
             self._x_prev = None
+            self._target_prev[...] = np.nan
             return False
         pos_l = positions[self.learned]
-        # A joint whose reply was missed this tick reads NaN: that learner's state and
-        # reward are unknown, so it neither learns from this tick nor from the next (whose
+        roll_ok = now - inputs.roll_t <= self.cfg.safety.target_stale_s
+        values = self._state.values(inputs, inputs.roll if roll_ok else math.nan,
+                                    self.movement_t, positions, velocities)
+        # A joint whose reply was missed this tick reads NaN: a learner whose state or reward
+        # needs it is unknown, so it neither learns from this tick nor from the next (whose
         # previous state this would be). A NaN reward would poison its weights for good.
-        seen = np.isfinite(pos_l) & bool(np.isfinite(positions[self.elbow])
-                                         and np.isfinite(velocities[self.elbow]))
-        feats = self.setup.coder.encode(self._state.of(
-            inputs.emg_diff, positions[self.elbow], velocities[self.elbow], pos_l, seen))
+        seen = self._state.seen(values).copy()
+        feats = self._state.features(values, seen)
         # Each learner learns only from ticks where its own target is known.
         known = np.zeros(len(seen), dtype=bool)
         if self.learning and self._x_prev is not None and self._have_action:
             known = np.isfinite(targets) & seen & self._seen_prev
+        reward = self._reward(known, targets, pos_l, velocities[self.learned])
         learned = bool(known.any())
-        reward = np.where(known, -np.abs(np.where(known, targets, 0.0)
-                                         - np.where(known, pos_l, 0.0)), 0.0)
         # The replay's kernel: learn from the last transition, then the policy at this state.
         x_prev = feats if self._x_prev is None else self._x_prev
         self.mu, self.sigma = bank.step(x_prev, feats, reward, self.action, self.action_mu,
@@ -206,9 +230,34 @@ class Controller:
             self.updates += 1
         self._x_prev = feats
         self._seen_prev = seen
-        if not self._have_action:
+        self._target_prev[...] = targets
+        if self._have_action:
+            self._action_prev[...] = self.action
+        else:
             self.draw_actions()
         return learned
+
+    def _reward(self, known: np.ndarray, targets: np.ndarray, pos_l: np.ndarray,
+                vel_l: np.ndarray) -> np.ndarray:
+        """Each learner's reward (``policy.learners.J.reward``) where it learns, else 0; a
+        learner with a velocity term also needs the previous tick's target (`known` is
+        narrowed in place)."""
+        err = np.abs(np.where(known, targets, 0.0) - np.where(known, pos_l, 0.0))
+        if self._angle_only:
+            return np.where(known, -err, 0.0)
+        w = self._w
+        r = w[:, 0] * err
+        vel = w[:, 1] != 0.0
+        if vel.any():
+            known &= ~vel | np.isfinite(self._target_prev)
+            tv = (targets - self._target_prev) / self.setup.tick_s
+            r += np.where(vel & known, w[:, 1] * np.abs(np.where(known, tv - vel_l, 0.0)), 0.0)
+        if w[:, 2].any():
+            r += w[:, 2] * np.abs(self.action)
+        if w[:, 3].any():
+            jerk = np.where(np.isfinite(self._action_prev), self.action - self._action_prev, 0.0)
+            r += w[:, 3] * np.abs(jerk)
+        return np.where(known, -r, 0.0)
 
     def draw_actions(self) -> None:
         """The action hold's clock: a new action per learner from the latest tick's policy."""

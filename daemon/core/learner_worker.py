@@ -3,8 +3,9 @@
     python -m daemon.core.learner_worker     (started by the daemon; messages on stdin/stdout)
 
 In learn mode (``learning.learner = "replay"``) it replays the session's demonstration so far —
-the same episodes (`daemon.core.session_rows`) and the same Algorithm 1 replay
-(`policy.training.Replay`) as ``bento-lfd train`` — continuously, at full speed, and every
+the same episodes (`daemon.core.session_rows`, with the extra signals the configured learners'
+inputs read) and the same Algorithm 1 replay (`policy.training.Replay`, following the
+configuration's layouts) as ``bento-lfd train`` — continuously, at full speed, and every
 ``learning.handover_s`` writes its policy atomically to a numbered file in the session
 directory and tells the daemon, with its greedy error on the last ``learning.error_window_s``
 of the demonstration. As the demonstration grows the replay is rebuilt over the longer table
@@ -36,7 +37,7 @@ import numpy as np
 
 from daemon.core import learners
 from daemon.core.learner_messages import Decoder, MessageError, encode
-from daemon.core.session_rows import demonstration
+from daemon.core.session_rows import TARGETS, demonstration
 from policy.evaluation import evaluate
 from policy.training import Replay, train, warm_up
 
@@ -83,6 +84,9 @@ class Worker:
         self.dir = Path(setup_msg["session_dir"])
         self.seed = int(setup_msg.get("seed", 0))
         self.setup = learners.setup_from_config(self.cfg)
+        # The rows' extra columns: the daemon's `Session` derives the same list from the same
+        # configuration (`daemon.core.session_rows`), so the replay sees what the learners read.
+        self.signals = self.setup.space.demo_columns(self.setup.joints)
         self.fd_in = fd_in
         self.out = out
         self.decoder = Decoder()
@@ -118,7 +122,12 @@ class Worker:
         kind = msg["kind"]
         if kind == "rows":
             rows = np.asarray(msg["rows"], dtype=np.float64)
-            if rows.ndim == 2 and len(rows):
+            width = TARGETS + len(self.setup.joints) + len(self.signals)
+            if rows.ndim == 2 and len(rows) and rows.shape[1] != width:
+                self.out({"kind": "error", "error": f"rows of {rows.shape[1]} columns ignored: "
+                          f"the configuration's learners read {width} (its joints' targets "
+                          f"and signals {list(self.signals)})"})
+            elif rows.ndim == 2 and len(rows):
                 self.rows.append(rows)
                 self.n_rows += len(rows)
         elif kind == "replay":
@@ -164,7 +173,7 @@ class Worker:
         rows = np.concatenate(self.rows) if self.rows else np.empty((0, 1))
         self.rows = [rows] if len(rows) else []
         return demonstration(rows, self.setup.joints, self.setup.tick_s,
-                             self.cfg.training.min_episode_s)
+                             self.cfg.training.min_episode_s, self.signals)
 
     def rebuild(self) -> None:
         """A replay over the demonstration as it now stands, carrying on where it was."""

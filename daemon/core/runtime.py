@@ -135,6 +135,7 @@ class Daemon:
         self.latch = FaultLatch(clock)
         self.gate = SafetyGate(GateLimits.from_config(cfg))
         self.inputs = Inputs()
+        self._tick_inputs = Inputs()  # a copy of `inputs` as each tick read them
         self.pipeline = EmgPipeline(n_channels, [s - 1 for s in cfg.emg.biceps],
                                     [s - 1 for s in cfg.emg.triceps],
                                     emg_normalisation(cfg, n_channels), cfg.emg.tau)
@@ -301,13 +302,18 @@ class Daemon:
             velocities = r.velocities if r is not None else self._velocities
             c0 = time.perf_counter()
             faulted = self.latch.faulted  # what the gate sees is what the recording says
-            out = self.controller.tick(now, positions, velocities, arm_age, self.inputs,
-                                       faulted, hold=hold)
+            # The inputs this tick used: the device tasks may update them during the awaits
+            # below, and the recording and the session's rows must hold what the learners saw.
+            seen = self._tick_inputs
+            seen.__dict__.update(self.inputs.__dict__)
+            out = self.controller.tick(now, positions, velocities, arm_age, seen, faulted,
+                                       hold=hold)
             self.control_time.add(time.perf_counter() - c0)
             self.last_output = out
-            self.session.on_tick(info.index, hold, self.inputs.emg_diff,
+            self.session.on_tick(info.index, hold, seen.emg_diff,
                                  positions[self.controller.elbow],
-                                 velocities[self.controller.elbow], out.targets)
+                                 velocities[self.controller.elbow], out.targets, inputs=seen,
+                                 positions=positions, velocities=velocities, now=now)
             cmd = np.asarray(out.gate.out)
             if arm_io and arm_health.connected:
                 try:
@@ -321,7 +327,7 @@ class Daemon:
             np.maximum(self.max_command, np.abs(cmd), out=self.max_command)
             if self.recording is not None:
                 self.recording.tick(info, now, positions, velocities, arm_age, out, faulted,
-                                    self.controller, self.inputs.emg_diff)
+                                    self.controller, seen.emg_diff, seen)
             sched.done()
             self._after_tick()
 

@@ -42,7 +42,7 @@ from daemon.core.controller import Controller, Mode
 from daemon.core.events import EventLog
 from daemon.core.learner_link import LearnerLink
 from daemon.core.offload import OffloadTimeout, run_detached
-from daemon.core.session_rows import SessionRows
+from daemon.core.session_rows import SessionRows, SignalReader
 from daemon.core.startup import StartupError
 from daemon.core.supervision import wait_stop
 from daemon.core.weights_store import WeightsStore
@@ -114,7 +114,12 @@ class Session:
         self._stop = stop
         self.dir = directory
         self._switch = switch
-        self.rows = SessionRows(setup.joints)
+        # The extra columns the learners' inputs read, taken from each tick's readings (none
+        # for the paper's layout, so the default tick does no more than before).
+        signals = setup.space.demo_columns(setup.joints)
+        self.rows = SessionRows(setup.joints, signals)
+        self._signals = (SignalReader(signals, cfg.arm.joints.names(),
+                                      cfg.safety.target_stale_s) if signals else None)
         self.link = LearnerLink(cfg.learning.nice, self._start_messages, self._on_message,
                                 self._on_exit, stop)
         self.in_use = PolicyInfo("new")
@@ -139,10 +144,15 @@ class Session:
     # -- the tick's side -----------------------------------------------------------------------
 
     def on_tick(self, index: int, hold: bool, emg_diff: float, elbow: float, elbow_vel: float,
-                targets: Any) -> None:
-        """(the tick loop) One row of the session's demonstration."""
+                targets: Any, *, inputs: Any = None, positions: Any = None,
+                velocities: Any = None, now: float = math.nan) -> None:
+        """(the tick loop) One row of the session's demonstration. `inputs` (the daemon's
+        `Inputs`), the arm's `positions`/`velocities` and the clock `now` give the extra
+        signals the learners read; without them those are NaN (no episode)."""
         demonstrating = not hold and self.controller.mode in (Mode.RECORD, Mode.LEARN)
-        self.rows.add(index, demonstrating, emg_diff, elbow, elbow_vel, targets)
+        signals = (None if self._signals is None
+                   else self._signals.read(inputs, positions, velocities, now))
+        self.rows.add(index, demonstrating, emg_diff, elbow, elbow_vel, targets, signals)
 
     def loaded(self, source: str, path: Path | None) -> None:
         """The learners the run started with (from the weights file, or new)."""

@@ -5,7 +5,10 @@ The recording's streams are declared here once (`tick_columns`, `emg_columns`, `
 columns are monotonic seconds since the session started (`t0`). A tick row holds both the
 tick's deadline on the tick grid (`t_sched`) and the clock read after the arm read (`t`, which
 bus-reply jitter moves); its `index` is the grid index, so a skipped tick or a lost row shows as
-an index jump. `status_snapshot` builds
+an index jump. Beside ``emg_diff`` it holds the muscles' normalised smoothed levels
+(``emg_biceps``, ``emg_triceps``) and the training wrist's IMU roll (``wrist_roll``, NaN when
+older than ``safety.target_stale_s``), the signals a learner may take as inputs (issue 16).
+`status_snapshot` builds
 the status socket's reply, `run_summary` what `bento-lfd run` prints at the end.
 """
 
@@ -30,6 +33,7 @@ from drivers.base import EmgBlock, GloveRecord
 
 if TYPE_CHECKING:
     from daemon.core.clock import TickInfo
+    from daemon.core.inputs import Inputs
 
 log = logging.getLogger("bento_lfd.runtime")
 
@@ -44,11 +48,14 @@ def tick_columns(joints: tuple[str, ...], learned: tuple[str, ...]) -> Columns:
 
     `t`: session time read after the arm read; `t_sched`: the tick's deadline on the grid
     (session time, NaN on the final-stop row, which is no tick of the grid); `index`: the grid
-    index; `lateness_s`: how late the tick woke (so `t - t_sched >= lateness_s`)."""
+    index; `lateness_s`: how late the tick woke (so `t - t_sched >= lateness_s`);
+    `emg_biceps`/`emg_triceps`: the normalised smoothed muscle levels the tick saw;
+    `wrist_roll`: the training wrist's roll (rad), NaN when stale."""
     cols = [("t", "<f8"), ("t_sched", "<f8"), ("index", "<i8"), ("lateness_s", "<f8"),
             ("mode", "<u1"),
             ("faulted", "<u1"), ("arm_age_s", "<f8"), ("emg_age_s", "<f8"),
-            ("emg_diff", "<f8"), ("elbow", "<f8"), ("elbow_vel", "<f8")]
+            ("emg_diff", "<f8"), ("elbow", "<f8"), ("elbow_vel", "<f8"),
+            ("emg_biceps", "<f8"), ("emg_triceps", "<f8"), ("wrist_roll", "<f8")]
     for j in joints:
         cols += [(f"pos_{j}", "<f8"), (f"vel_{j}", "<f8"), (f"cmd_in_{j}", "<f8"),
                  (f"cmd_out_{j}", "<f8"), (f"gate_{j}", "<u2")]
@@ -80,6 +87,7 @@ class SessionRecording:
         self.recorder = recorder
         self.directory = directory
         self.t0 = t0
+        self._roll_stale_s = cfg.safety.target_stale_s  # as the wrist_rot target's roll
         cols = tick_columns(joints, learned)
         self._row = np.zeros(1, dtype=np.dtype(cols))  # filled in place each tick
         # Column names per joint, made once rather than at every tick.
@@ -100,7 +108,8 @@ class SessionRecording:
 
     def tick(self, info: TickInfo, now: float, positions: np.ndarray,
              velocities: np.ndarray, arm_age: float, out: TickOutput, faulted: bool,
-             controller: Controller, emg_diff: float) -> None:
+             controller: Controller, emg_diff: float, inputs: Inputs | None = None) -> None:
+        """One tick's row; `inputs` gives the muscle levels and the roll (NaN without)."""
         row = self._row
         c = controller
         row["t"] = now - self.t0
@@ -114,6 +123,13 @@ class SessionRecording:
         row["emg_diff"] = emg_diff
         row["elbow"] = positions[c.elbow]
         row["elbow_vel"] = velocities[c.elbow]
+        if inputs is None:
+            row["emg_biceps"] = row["emg_triceps"] = row["wrist_roll"] = math.nan
+        else:
+            row["emg_biceps"] = inputs.biceps
+            row["emg_triceps"] = inputs.triceps
+            row["wrist_roll"] = (inputs.roll if now - inputs.roll_t <= self._roll_stale_s
+                                 else math.nan)
         for k, (pos, vel, cmd_in, cmd_out, gate) in enumerate(self._per_joint):
             row[pos] = positions[k]
             row[vel] = velocities[k]

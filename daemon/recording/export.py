@@ -8,6 +8,16 @@ before the glove answers) and ``pos_J`` (J's measured angle); other columns are 
 is a *complete row* when every one of those values for the requested joints is finite (the
 final-stop row, whose ``t_sched`` is NaN, never is).
 
+Extra signals (``signals``: the columns the configured learners' inputs read,
+`policy.state_layout.StateSpace.demo_columns`, see :func:`signal_needs`): ``emg_biceps``,
+``emg_triceps`` and ``wrist_roll`` are the tick stream's columns of those names (recorded since
+issue 16; ``wrist_roll`` is NaN while the roll is stale), and ``J`` / ``J_vel`` of a joint that
+is not learned come from ``pos_J`` / ``vel_J``. They go into
+:attr:`policy.demonstration.Demonstration.signals` (and the CSV after the joint columns); a row
+is complete only when they are finite too. A recording without a needed column is an error
+naming the column and the input that needs it; a recording made before they existed still
+exports for a configuration that needs none.
+
 Runs and episodes
 -----------------
 Gaps are found by tick index, never by time: consecutive complete rows whose ``index`` steps
@@ -59,9 +69,10 @@ from daemon.config import Config
 from daemon.recording.format import RecordingError
 from daemon.recording.reader import ReadReport, read_stream
 from policy.demonstration import TICK_TOLERANCE, Demonstration, check_demonstration, write_csv
+from policy.state_layout import StateSpace, joint_signal
 
 __all__ = ["MIN_EPISODE_S", "TICK_STREAM", "Episode", "ExportReport", "demonstration_checks",
-           "demonstration_from_recording", "episode_runs", "export_csv"]
+           "demonstration_from_recording", "episode_runs", "export_csv", "signal_needs"]
 
 log = logging.getLogger(__name__)
 
@@ -201,6 +212,32 @@ def demonstration_checks(cfg: Config, joints: Sequence[str]
     return limits, {"elbow": cfg.velocity_bound("elbow")}
 
 
+def signal_needs(space: StateSpace, joints: Sequence[str]) -> dict[str, str]:
+    """The extra columns the learners of `joints` read (`space.demo_columns`, in its order),
+    each with the inputs that need it (``policy.learners.hand.inputs 'wrist_roll'``): the
+    ``signals`` argument of :func:`demonstration_from_recording`."""
+    out: dict[str, str] = {}
+    for column in space.demo_columns(joints):
+        users = []
+        for j in joints:
+            for name in space.layout(j).signals:
+                js = joint_signal(name)
+                if name == column or (js is not None and js[1] and js[0] == column):
+                    users.append(f"policy.learners.{j}.inputs {name!r}")
+        out[column] = ", ".join(users) or "a learner's inputs"
+    return out
+
+
+def _signal_source(column: str) -> str:
+    """The tick stream's column of an extra signal: ``J``/``J_vel`` → ``pos_J``/``vel_J``."""
+    if column in ("emg_biceps", "emg_triceps", "wrist_roll"):
+        return column
+    js = joint_signal(column)
+    if js is None:
+        raise ValueError(f"{column!r} is not a recorded demonstration column")
+    return f"{'vel' if js[1] else 'pos'}_{js[0]}"
+
+
 # -- reading ------------------------------------------------------------------------------------
 
 
@@ -216,12 +253,15 @@ def _read_ticks(d: Path) -> tuple[np.ndarray, ReadReport]:
         raise
 
 
-def _columns(d: Path, rows: np.ndarray, needed: Sequence[str]) -> dict[str, np.ndarray]:
-    """The ``needed`` scalar columns of the tick stream as float64; a missing one is named."""
+def _columns(d: Path, rows: np.ndarray, needed: Sequence[str],
+             why: Mapping[str, str] | None = None) -> dict[str, np.ndarray]:
+    """The ``needed`` scalar columns of the tick stream as float64; a missing one is named,
+    with what needs it (``why``: column → text) where that is known."""
     names = rows.dtype.names or ()
     for name in needed:
         if name not in names:
-            raise RecordingError(f"{d}: stream {TICK_STREAM!r} lacks column {name!r} "
+            reason = f", needed by {why[name]}" if why and name in why else ""
+            raise RecordingError(f"{d}: stream {TICK_STREAM!r} lacks column {name!r}{reason} "
                                  f"(has: {', '.join(names)})")
         if rows.dtype[name].shape:
             raise RecordingError(f"{d}: stream {TICK_STREAM!r} column {name!r} is not a scalar "
@@ -331,16 +371,16 @@ def _no_episode(d: Path, runs: list[tuple[int, int]], good: np.ndarray, needed: 
 
 
 def _concatenate(cols: Mapping[str, np.ndarray], joints: Sequence[str],
-                 episodes: Sequence[tuple[int, int]], tick_s: float, source: str
-                 ) -> tuple[Demonstration, np.ndarray]:
+                 signals: Mapping[str, str], episodes: Sequence[tuple[int, int]], tick_s: float,
+                 source: str) -> tuple[Demonstration, np.ndarray]:
     """The episodes' rows one after another, ``t`` on the tick grid; and each row's position
-    in the stream."""
+    in the stream. ``signals``: demonstration column → tick stream column."""
     pos = np.concatenate([np.arange(a, b) for a, b in episodes])
     kept = {n: v[pos] for n, v in cols.items()}
     demo = Demonstration(
         np.arange(pos.size) * tick_s, kept["emg_diff"], kept["elbow"], kept["elbow_vel"],
         {j: kept[f"target_{j}"] for j in joints}, {j: kept[f"pos_{j}"] for j in joints},
-        source=source)
+        source=source, signals={c: kept[src] for c, src in signals.items()})
     return demo, pos
 
 
@@ -357,6 +397,22 @@ def _check_ranges(d: Path, demo: Demonstration, t: np.ndarray,
                              f"{float(t[i])!r} s: {text}")
 
 
+def _wanted(rows: np.ndarray, joints: Sequence[str], signals: Sequence[str] | Mapping[str, str],
+            optional_targets: Sequence[str]) -> tuple[list[str], dict[str, str], list[str]]:
+    """The joints with a target column, the extra signals (demonstration column → stream
+    column; an absent optional target's joint among them) and every stream column needed."""
+    names = rows.dtype.names or ()
+    extra = {c: _signal_source(c) for c in signals}
+    absent = [j for j in optional_targets if f"target_{j}" not in names]
+    extra.update({j: f"pos_{j}" for j in absent})
+    joints = [j for j in joints if j not in absent]
+    needed = [*BASE_COLUMNS, *(f"target_{j}" for j in joints), *(f"pos_{j}" for j in joints)]
+    needed += [src for src in extra.values() if src not in needed]
+    if SCHED_COLUMN in names:
+        needed.append(SCHED_COLUMN)
+    return joints, extra, needed
+
+
 def demonstration_from_recording(
     directory: str | os.PathLike[str],
     joints: Sequence[str],
@@ -365,14 +421,19 @@ def demonstration_from_recording(
     limits: Mapping[str, tuple[float, float]] | None = None,
     velocity_bounds: Mapping[str, float] | None = None,
     min_episode_s: float = MIN_EPISODE_S,
+    signals: Sequence[str] | Mapping[str, str] = (),
+    optional_targets: Sequence[str] = (),
 ) -> tuple[Demonstration, ExportReport]:
     """The demonstration table of the recording in ``directory`` for the learned ``joints``:
     every episode (see the module docstring), concatenated.
 
-    ``tick_s``: the learning tick (default: the recording's own). ``limits`` (joint → (min,
-    max) rad) and ``velocity_bounds`` (joint → rad/s): the range checks of
-    :func:`policy.demonstration.read_csv`; a kept row outside is an error. ``min_episode_s``:
-    the shortest run kept (``training.min_episode_s``).
+    ``signals``: the extra columns to take (module docstring), or a mapping column → what needs
+    it (:func:`signal_needs`, named when missing). ``optional_targets``: joints whose
+    ``target_J`` may be absent (a scheduled target): such a joint comes back without a target,
+    its ``pos_J`` as the signal ``J``. ``tick_s``: the learning tick (default: the recording's
+    own). ``limits`` (joint → (min, max) rad) and ``velocity_bounds`` (joint → rad/s): the
+    range checks of :func:`policy.demonstration.read_csv` (a kept row outside is an error).
+    ``min_episode_s``: the shortest run kept (``training.min_episode_s``).
     Raises :class:`RecordingError` (naming the directory) when there is no ``tick`` stream, a
     needed column is missing (named), the recording's tick is not ``tick_s``, or no run is
     an episode (naming the longest run and the minimum).
@@ -386,10 +447,10 @@ def demonstration_from_recording(
     if not (math.isfinite(min_episode_s) and min_episode_s >= 0):
         raise ValueError(f"min_episode_s must be >= 0, got {min_episode_s}")
     rows, stream = _read_ticks(d)
-    needed = [*BASE_COLUMNS, *(f"target_{j}" for j in joints), *(f"pos_{j}" for j in joints)]
-    if SCHED_COLUMN in (rows.dtype.names or ()):
-        needed.append(SCHED_COLUMN)
-    cols = _columns(d, rows, needed)
+    joints, extra, needed = _wanted(rows, joints, signals, optional_targets)
+    why = ({extra[c]: f"{v} (demonstration column {c!r})" for c, v in signals.items()}
+           if isinstance(signals, Mapping) else None)
+    cols = _columns(d, rows, needed, why)
     good = np.ones(len(rows), dtype=bool)
     for v in cols.values():
         good &= np.isfinite(v)
@@ -398,7 +459,7 @@ def demonstration_from_recording(
     kept = episode_runs(good, grid.index, grid.tick_s, min_episode_s)
     if not kept:
         raise _no_episode(d, runs, good, needed, grid, min_episode_s)
-    demo, pos = _concatenate(cols, joints, kept, grid.tick_s, str(d))
+    demo, pos = _concatenate(cols, joints, extra, kept, grid.tick_s, str(d))
     _check_ranges(d, demo, cols["t"][pos], limits, velocity_bounds)
     episodes = tuple(Episode(int(grid.index[a]), a, b - a, (b - a) * grid.tick_s,
                              float(grid.sched[a])) for a, b in kept)
@@ -423,11 +484,13 @@ def export_csv(
     limits: Mapping[str, tuple[float, float]] | None = None,
     velocity_bounds: Mapping[str, float] | None = None,
     min_episode_s: float = MIN_EPISODE_S,
+    signals: Sequence[str] | Mapping[str, str] = (),
 ) -> ExportReport:
-    """Write the demonstration CSV of a recording atomically; returns the export report."""
+    """Write the demonstration CSV of a recording atomically (with the extra ``signals``
+    columns, see :func:`demonstration_from_recording`); returns the export report."""
     demo, report = demonstration_from_recording(directory, joints, tick_s=tick_s, limits=limits,
                                                 velocity_bounds=velocity_bounds,
-                                                min_episode_s=min_episode_s)
+                                                min_episode_s=min_episode_s, signals=signals)
     write_csv(demo, out_path)
     log.info("exported %d rows (%.1f s) of %s to %s", len(demo), demo.duration, directory,
              out_path)

@@ -4,6 +4,9 @@ the tests in this folder: conftest.py puts it on sys.path)."""
 from __future__ import annotations
 
 import asyncio
+import os
+import pty
+import select
 from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import Any
@@ -55,3 +58,26 @@ async def until(predicate: Callable[[], bool], timeout: float = 15.0) -> None:
 
 def ticks(tmp_path: Path) -> np.ndarray:
     return read_session(tmp_path / "rec").streams["tick"]
+
+
+def run_on_pty(argv: list[str], timeout: float = 120.0) -> tuple[int, str]:
+    """Run `argv` with stdout and stderr on a pseudo-terminal (as a user at a terminal would);
+    its exit code and everything it wrote."""
+    pid, fd = pty.fork()
+    if pid == 0:  # child: stdout and stderr are the pty
+        os.execv(argv[0], argv)
+    out = b""
+    while True:
+        ready, _, _ = select.select([fd], [], [], timeout)
+        if not ready:
+            break
+        try:
+            chunk = os.read(fd, 4096)
+        except OSError:  # the child closed the pty
+            break
+        if not chunk:
+            break
+        out += chunk
+    _, status = os.waitpid(pid, 0)
+    os.close(fd)
+    return os.waitstatus_to_exitcode(status), out.decode(errors="replace")

@@ -39,8 +39,8 @@ def run(args: argparse.Namespace) -> int:
     from policy.weights import WeightsError
 
     cfg = config(args)
-    demo, used = read_demonstration(args.demo, cfg)
     setup = learners.setup_from_config(cfg)
+    demo, used = read_demonstration(args.demo, cfg, setup)  # what the configured learners read
     try:
         bank, _meta = learners.load(args.weights, setup)
     except WeightsError as exc:

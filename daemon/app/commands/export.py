@@ -32,16 +32,20 @@ def run(args: argparse.Namespace) -> int:
         return _run_all(args)
     if args.format is not None:
         raise UsageError("--format applies to --all (the demonstration table is CSV)")
-    from daemon.recording.export import demonstration_checks, export_csv
+    from daemon.core.learners import setup_from_config
+    from daemon.recording.export import demonstration_checks, export_csv, signal_needs
     from daemon.recording.format import RecordingError
 
     cfg = config(args)
+    setup = setup_from_config(cfg)
     try:
         joints = list(cfg.policy.joints)
         limits, bounds = demonstration_checks(cfg, joints)
+        # The extra columns the configured learners read (none for the paper's state).
         report = export_csv(args.recording, args.out, joints, tick_s=cfg.daemon.tick_s,
                             limits=limits, velocity_bounds=bounds,
-                            min_episode_s=cfg.training.min_episode_s)
+                            min_episode_s=cfg.training.min_episode_s,
+                            signals=signal_needs(setup.space, setup.joints))
     except RecordingError as exc:
         raise UsageError(str(exc)) from None
     print(f"wrote {args.out}" + (f" ({report})" if report else ""))

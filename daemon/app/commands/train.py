@@ -43,8 +43,8 @@ def run(args: argparse.Namespace) -> int:
     minutes = training_minutes(args, cfg)
     seed = cfg.training.seed if args.seed is None else args.seed
     require_seed(seed)
-    demo, used = read_demonstration(args.demo, cfg)
     setup = learners.setup_from_config(cfg)
+    demo, used = read_demonstration(args.demo, cfg, setup)  # what the configured learners read
     warm_up()
     bank = setup.new_bank()
     replay = Replay(demo, setup.joints, setup.space, setup.coder, setup.params, bank,

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from daemon_kit import run_on_pty
 
 from daemon.app.cli import main
 
@@ -135,29 +136,9 @@ def test_bad_config_exits_2_naming_the_key(files: dict) -> None:
 
 
 def test_progress_bar_on_a_terminal(files: dict) -> None:
-    import os
-    import pty
-    import select
-
-    pid, fd = pty.fork()
-    if pid == 0:  # child: stdout and stderr are the pty
-        os.execv(BIN, [BIN, "train", str(files["train"]), "--out",
-                       str(files["dir"] / "tty.npz"), "--minutes", "3"])
-    out = b""
-    while True:
-        ready, _, _ = select.select([fd], [], [], 120)
-        if not ready:
-            break
-        try:
-            chunk = os.read(fd, 4096)
-        except OSError:  # the child closed the pty
-            break
-        if not chunk:
-            break
-        out += chunk
-    _, status = os.waitpid(pid, 0)
-    assert os.waitstatus_to_exitcode(status) == 0, out
-    text = out.decode(errors="replace")
+    code, text = run_on_pty([BIN, "train", str(files["train"]), "--out",
+                             str(files["dir"] / "tty.npz"), "--minutes", "3"])
+    assert code == 0, text
     assert "training [" in text and "100.0%" in text and "\r" in text
 
 
@@ -275,15 +256,16 @@ def test_each_command_is_its_own_module_in_help_order() -> None:
 
     from daemon.app import cli
 
-    names = ["demo", "run", "train", "evaluate", "export", "probe", "simulate", "calibrate",
-             "status", "dashboard"]
+    names = ["demo", "run", "train", "evaluate", "compare", "export", "probe", "simulate",
+             "calibrate", "status", "dashboard"]
     assert [m.__name__.rsplit(".", 1)[1] for m in cli.COMMANDS] == names
     parser = cli.build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     assert list(sub.choices) == names
     minimal = {"train": ["d.csv", "--out", "w.npz"], "evaluate": ["d.csv", "--weights", "w"],
                "export": ["rec", "--out", "e.csv"], "simulate": ["arm"],
-               "calibrate": ["emg"]}
+               "calibrate": ["emg"],
+               "compare": ["a.toml", "--demo", "d.csv", "--test", "t.csv"]}
     for module, name in zip(cli.COMMANDS, names, strict=True):
         args = parser.parse_args([name, *minimal.get(name, [])])
         assert args.func is module.run, name

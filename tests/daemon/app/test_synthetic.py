@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 from pathlib import Path
 
@@ -14,6 +15,7 @@ from daemon.config import Config, from_mapping
 from daemon.core.inputs import target_map
 from daemon.devices.simulated import person_for
 from policy.demonstration import Demonstration, read_csv, write_csv
+from policy.state_layout import movement_time
 
 CFG = Config()
 JOINTS = ("wrist_flex", "wrist_rot", "hand")
@@ -36,7 +38,7 @@ def test_columns_and_round_trip(demo: Demonstration, tmp_path: Path) -> None:
     out = tmp_path / "demo.csv"
     write_csv(demo, out)
     back = read_csv(out, joints=CFG.policy.joints, limits=_limits(),
-                    tick_s=CFG.daemon.tick_s)
+                    tick_s=CFG.daemon.tick_s, signals=tuple(demo.signals))
     for (na, a), (nb, b) in zip(demo.columns(), back.columns(), strict=True):
         assert na == nb and np.array_equal(a, b)
 
@@ -155,9 +157,67 @@ def test_bad_arguments() -> None:
     with pytest.raises(ValueError, match="emg_rate_hz"):
         generate_demonstration(CFG, 1.0, seed=0, emg_rate_hz=10.0)
     shoulder = dataclasses.replace(CFG, policy=dataclasses.replace(
-        CFG.policy, joints=["shoulder"]))
+        CFG.policy, joints=["shoulder"]))  # no target source (the loader would refuse it)
     with pytest.raises(ValueError, match="shoulder"):
         generate_demonstration(shoulder, 1.0, seed=0)
     # A finger sensor the glove does not have is refused by the configuration itself.
     with pytest.raises(ValueError, match="finger_sensors"):
         from_mapping({"targets": {"finger_sensors": [18]}})
+
+
+# -- the extra signal columns (issue 16) ---------------------------------------------------------
+
+#: SHA-256 of the CSV text of `simulate demonstration --seconds 120 --seed 3`'s first 30 s
+#: (header and 751 rows), generated before the signal columns existed.
+BEFORE_SIGNALS = "b8c78dc92d065db90ff743eed5113109159d81e7056394c11637cf7bdf36e0d9"
+
+
+def test_the_default_demonstration_is_unchanged_in_every_column_it_had(tmp_path: Path) -> None:
+    d = generate_demonstration(CFG, 30.0, seed=3)
+    old = Demonstration(d.t, d.emg_diff, d.elbow, d.elbow_vel, d.targets, d.measured)
+    write_csv(old, tmp_path / "old.csv")
+    text = "\n".join((tmp_path / "old.csv").read_text().splitlines())
+    assert hashlib.sha256(text.encode()).hexdigest() == BEFORE_SIGNALS
+
+
+def test_signal_columns_muscles_roll_and_the_held_shoulder(demo: Demonstration) -> None:
+    assert list(demo.signals) == ["emg_biceps", "emg_triceps", "wrist_roll", "shoulder",
+                                  "shoulder_vel"]
+    b, tr = demo.signals["emg_biceps"], demo.signals["emg_triceps"]
+    assert np.all((b >= 0.0) & (b <= 1.0)) and np.all((tr >= 0.0) & (tr <= 1.0))
+    inside = np.abs(b - tr) < 1.0  # emg_diff is their difference, clipped to [-1, 1]
+    np.testing.assert_allclose(demo.emg_diff[inside], (b - tr)[inside], atol=1e-12)
+    assert b.std() > 0.1 and tr.std() > 0.05
+    pose = person_for(CFG, 1).pose(demo.t[:300])
+    np.testing.assert_array_equal(demo.signals["wrist_roll"][:300], pose.wrist_roll)
+    assert np.all(demo.signals["shoulder"] == 0.5 * sum(CFG.joint_limits("shoulder")))
+    assert np.all(demo.signals["shoulder_vel"] == 0.0)
+
+
+def test_a_joint_left_out_of_learning_is_held_and_a_scheduled_shoulder_follows_its_schedule(
+        ) -> None:
+    cfg = from_mapping({"policy": {"joints": ["shoulder", "wrist_flex", "hand"], "learners": {
+        "shoulder": {"target": "schedule", "schedule_s": [0.0, 3.0, 6.0],
+                     "schedule_rad": [2.0, 4.0, 2.0]},
+        "hand": {"target": "schedule", "schedule_s": [0.0, 1.0, 2.0],
+                 "schedule_rad": [3.0, 4.0, 3.0], "schedule_clock": "movement"}}}})
+    d = generate_demonstration(cfg, 20.0, seed=1)
+    assert d.joints == ("shoulder", "wrist_flex", "hand")
+    assert [k for k in d.signals if k not in ("emg_biceps", "emg_triceps", "wrist_roll")] == [
+        "wrist_rot", "wrist_rot_vel"]
+    assert np.all(d.signals["wrist_rot"] == 0.5 * sum(cfg.joint_limits("wrist_rot")))
+    expected = np.interp(np.mod(d.t, 6.0), [0.0, 3.0, 6.0], [2.0, 4.0, 2.0])
+    np.testing.assert_allclose(d.targets["shoulder"], expected, atol=1e-12)
+    moving = movement_time(d.t, d.emg_diff, cfg.elbow.deadband, cfg.policy.movement_rest_s)
+    assert moving.max() > 1.0  # the movement clock runs and restarts
+    np.testing.assert_allclose(d.targets["hand"], np.interp(np.mod(moving, 2.0), [0, 1, 2],
+                                                            [3.0, 4.0, 3.0]), atol=1e-12)
+    # The shoulder is teleoperated toward its target, within its bound.
+    meas, bound = d.measured["shoulder"], cfg.velocity_bound("shoulder")
+    assert meas[0] == d.targets["shoulder"][0]
+    assert np.all(np.abs(np.diff(meas)) <= bound * cfg.daemon.tick_s + 1e-9)
+    assert np.abs(meas - d.targets["shoulder"]).mean() < 0.05
+    # The joints with the default sources keep today's targets.
+    base = generate_demonstration(CFG, 20.0, seed=1)
+    np.testing.assert_array_equal(d.targets["wrist_flex"], base.targets["wrist_flex"])
+    np.testing.assert_array_equal(d.emg_diff, base.emg_diff)

@@ -1,9 +1,10 @@
-"""Weights files checked against the configuration: the learning tick, the action hold and
-the update form (`policy.update`)."""
+"""Weights files checked against the configuration: the learning tick, the action hold, the
+update form (`policy.update`), and each learner's layout and target source (issue 16)."""
 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -202,3 +203,156 @@ async def test_learn_mode_learns_online_with_the_normalised_form(tmp_path: Path)
     assert np.abs(bank.arrays(setup.params)["w_mu"]).sum() > 0
     with pytest.raises(WeightsError, match=r"trained with policy\.update = 'normalised'"):
         learners.load(weights, learners.setup_from_config(make_cfg(tmp_path)))
+
+
+# -- issue 16: the learners' layouts and target sources -------------------------------------
+
+def _research(tmp_path: Path, **learner_tables: Any) -> Config:
+    return from_mapping({"daemon": {"state_dir": str(tmp_path / "state")},
+                         "policy": {"learners": learner_tables}})
+
+
+def test_the_default_setup_is_the_papers(tmp_path: Path) -> None:
+    from policy.state_layout import paper_layout
+
+    cfg = _cfg(tmp_path)
+    setup = learners.setup_from_config(cfg)
+    for j in setup.joints:
+        assert setup.space.layout(j) == paper_layout(j, setup.space)
+    assert setup.coder.n_inputs == 4
+    assert (setup.space.movement_threshold, setup.space.movement_rest_s) == (0.05, 0.5)
+    assert {j: s.kind for j, s in setup.targets.items()} == {
+        "wrist_flex": "wrist_pitch", "wrist_rot": "wrist_roll", "hand": "fingers"}
+    d = setup.describe()
+    # The keys every file had before issue 16 keep their values.
+    assert d["tiles"]["n_inputs"] == 4 and d["tiles"]["displacements"] == [1, 3, 7, 9]
+    assert d["state"] == {"emg": [-1.0, 1.0], "elbow": [2.737, 3.942],
+                          "elbow_velocity": [-2.0, 2.0],
+                          "joints": {"wrist_flex": [1.212, 5.105], "wrist_rot": [1.577, 4.714],
+                                     "hand": [2.958, 4.295]}}
+    assert d["learners"]["hand"] == {
+        "inputs": [["emg_diff", -1.0, 1.0], ["elbow", 2.737, 3.942], ["elbow_vel", -2.0, 2.0],
+                   ["hand", 2.958, 4.295]],
+        "reward": {"angle": 1.0, "velocity": 0.0, "effort": 0.0, "jerk": 0.0},
+        "target": "fingers"}
+
+
+def test_ranges_default_and_declared(tmp_path: Path) -> None:
+    cfg = from_mapping({"policy": {"joints": ["shoulder", "hand"], "movement_rest_s": 0.8,
+                                   "learners": {
+        "shoulder": {"target": "schedule", "schedule_s": [0.0, 2.0],
+                     "schedule_rad": [2.0, 3.0], "schedule_clock": "movement"},
+        "hand": {"inputs": ["emg_biceps", "emg_triceps", "wrist_roll", "movement_time",
+                            "wrist_flex_vel", "shoulder", "hand"],
+                 "ranges": {"movement_time": [0.0, 3.0], "hand": [3.0, 4.0]},
+                 "reward": {"velocity": 0.25, "jerk": 0.5}}}},
+                       "arm": {"joints": {"wrist_flex": {"max_velocity": 1.5}}},
+                       "elbow": {"deadband": 0.1}})
+    setup = learners.setup_from_config(cfg)
+    lay = setup.space.layout("hand")
+    rot_lo, rot_hi = cfg.joint_limits("wrist_rot")
+    assert [s.describe() for s in lay.inputs] == [
+        ["emg_biceps", 0.0, 1.0], ["emg_triceps", 0.0, 1.0],
+        ["wrist_roll", math.pi - rot_hi, math.pi - rot_lo], ["movement_time", 0.0, 3.0],
+        ["wrist_flex_vel", -1.5, 1.5], ["shoulder", 1.577, 4.714], ["hand", 3.0, 4.0]]
+    assert lay.reward.describe() == {"angle": 1.0, "velocity": 0.25, "effort": 0.0,
+                                     "jerk": 0.5}
+    assert setup.coder.n_inputs == 7
+    assert (setup.space.movement_threshold, setup.space.movement_rest_s) == (0.1, 0.8)
+    src = setup.targets["shoulder"]
+    assert (src.kind, src.clock) == ("schedule", "movement")
+    assert src.schedule is not None and src.schedule.at(1.0) == pytest.approx(2.5)
+    assert setup.describe()["learners"]["shoulder"]["schedule"] == {
+        "s": [0.0, 2.0], "rad": [2.0, 3.0], "clock": "movement"}
+
+
+def test_a_research_file_round_trips(tmp_path: Path) -> None:
+    cfg = _research(tmp_path, hand={"inputs": ["emg_diff", "elbow", "elbow_vel", "hand",
+                                               "wrist_flex"]})
+    path = _saved(tmp_path, cfg)
+    bank, meta = learners.load(path, learners.setup_from_config(cfg))
+    assert bank.n_learners == 3 and meta["tiles"]["n_inputs"] == 5
+
+
+HAND5 = ["emg_diff", "elbow", "elbow_vel", "hand", "wrist_flex"]
+
+
+@pytest.mark.parametrize("trained, configured, message", [
+    ({}, {"hand": {"inputs": HAND5}},
+     "hand: inputs [emg_diff, elbow, elbow_vel, hand] in the file, [emg_diff, elbow, "
+     "elbow_vel, hand, wrist_flex] configured: retrain, or configure policy.learners.hand as "
+     "the file was trained"),
+    ({"hand": {"inputs": HAND5}}, {},
+     "hand: inputs [emg_diff, elbow, elbow_vel, hand, wrist_flex] in the file, [emg_diff, "
+     "elbow, elbow_vel, hand] configured"),
+    ({}, {"wrist_rot": {"ranges": {"elbow_vel": [-1.0, 1.0]}}},
+     "wrist_rot: range of elbow_vel [-2.0, 2.0] in the file, [-1.0, 1.0] configured"),
+    ({}, {"hand": {"reward": {"velocity": 0.5}}},
+     "hand: reward velocity 0.0 in the file, 0.5 configured"),
+    ({}, {"wrist_flex": {"target": "fingers"}},
+     "wrist_flex: target source 'wrist_pitch' in the file, 'fingers' configured"),
+    ({"hand": {"reward": {"jerk": 0.1}}, "wrist_flex": {"reward": {"effort": 0.1}}}, {},
+     "wrist_flex: reward effort 0.1 in the file, 0.0 configured; hand: reward jerk 0.1 in the "
+     "file, 0.0 configured: retrain, or configure policy.learners.hand, "
+     "policy.learners.wrist_flex as the file was trained"),
+])
+def test_a_file_of_another_layout_is_refused_naming_the_difference(
+        tmp_path: Path, trained: dict[str, Any], configured: dict[str, Any],
+        message: str) -> None:
+    path = _saved(tmp_path, _research(tmp_path, **trained))
+    with pytest.raises(WeightsError) as info:
+        learners.load(path, learners.setup_from_config(_research(tmp_path, **configured)))
+    msg = str(info.value)
+    assert msg.startswith(f"{path}: ") and message in msg, msg
+
+
+def test_another_schedule_is_refused(tmp_path: Path) -> None:
+    def cfg(rad: list[float]) -> Config:
+        return from_mapping({"policy": {"joints": ["shoulder"], "learners": {"shoulder": {
+            "target": "schedule", "schedule_s": [0.0, 1.0], "schedule_rad": rad}}}})
+
+    path = _saved(tmp_path, cfg([2.0, 3.0]))
+    learners.load(path, learners.setup_from_config(cfg([2.0, 3.0])))
+    with pytest.raises(WeightsError, match=r"shoulder: target schedule .*'rad': \[2\.0, 3\.0\]"
+                       r".* in the file, .*'rad': \[2\.0, 3\.5\].* configured"):
+        learners.load(path, learners.setup_from_config(cfg([2.0, 3.5])))
+
+
+def _pre_issue_16(tmp_path: Path, cfg: Config) -> Path:
+    """A file as `save` wrote it before the learners' layouts were recorded."""
+    setup = learners.setup_from_config(cfg)
+    meta = {**setup.describe(), "hyper_parameters": setup.params.describe(),
+            "update_form": setup.params.form, "tick_s": setup.tick_s,
+            "action_hold_s": setup.hold_s, "training": {}}
+    del meta["learners"]
+    bank = setup.new_bank()
+    bank.load_arrays({k: np.full_like(v, 0.02) for k, v in bank.arrays(setup.params).items()})
+    path = tmp_path / "old.npz"
+    save_weights(path, bank.arrays(setup.params), meta)
+    return path
+
+
+def test_a_file_from_before_the_layouts_loads_under_the_default(tmp_path: Path) -> None:
+    cfg = _cfg(tmp_path)
+    path = _pre_issue_16(tmp_path, cfg)
+    bank, meta = learners.load(path, learners.setup_from_config(cfg))
+    assert "learners" not in meta and bank.n_learners == 3
+    # ...and counts as the paper's layout with the default sources.
+    with pytest.raises(WeightsError, match=r"old\.npz: hand: reward velocity 0\.0 in the file, "
+                       r"0\.3 configured"):
+        learners.load(path, learners.setup_from_config(
+            _research(tmp_path, hand={"reward": {"velocity": 0.3}})))
+    with pytest.raises(WeightsError, match=r"wrist_rot: target source 'wrist_roll' in the "
+                       r"file, 'wrist_pitch' configured"):
+        learners.load(path, learners.setup_from_config(
+            _research(tmp_path, wrist_rot={"target": "wrist_pitch"})))
+
+
+def test_a_malformed_learners_entry_is_refused(tmp_path: Path) -> None:
+    cfg = _cfg(tmp_path)
+    path = _legacy(tmp_path, cfg, (), learners=["hand"])
+    with pytest.raises(WeightsError, match=r"legacy\.npz: learners is \['hand'\], not a table"):
+        learners.load(path, learners.setup_from_config(cfg))
+    path = _legacy(tmp_path, cfg, (), learners={"hand": 3})
+    with pytest.raises(WeightsError, match=r"wrist_flex: no learner in the file"):
+        learners.load(path, learners.setup_from_config(cfg))

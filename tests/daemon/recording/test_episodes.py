@@ -122,7 +122,8 @@ def test_a_single_run_gives_the_demonstration_rows_unchanged(tmp_path: Path, cfg
     for name, with_sched in (("new", True), ("old", False)):
         got, rep = _export(cfg, _record(tmp_path / name, _rows(cfg, demo, 0.015,
                                                                 t_sched=with_sched)))
-        for (n, a), (m, b) in zip(got.columns(), demo.columns(), strict=True):
+        recorded = [c for c in demo.columns() if c[0] not in demo.signals]
+        for (n, a), (m, b) in zip(got.columns(), recorded, strict=True):
             assert n == m and a.tobytes() == b.tobytes(), (name, n)
         assert rep.t_start == pytest.approx(T0_S + START_INDEX * cfg.daemon.tick_s, abs=0.02)
 
