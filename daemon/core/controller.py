@@ -155,11 +155,18 @@ class Controller:
     # -- the tick ----------------------------------------------------------------------------
 
     def targets(self, inputs: Inputs, now: float) -> np.ndarray:
-        """Targets of the learned joints from their sources, NaN where stale or unknown."""
+        """Targets of the learned joints from their sources, NaN where stale or unknown (a
+        scheduled one while the EMG is stale)."""
         if math.isnan(self._mode_t0):
             self._mode_t0 = now
+        # A scheduled target moves a joint that nobody demonstrates: it runs only while the
+        # person is being read, so a lost EMG link stops it as it stops the elbow.
+        if now - inputs.emg_t <= self.cfg.safety.emg_stale_s:
+            session_t, movement_t = now - self._mode_t0, self.movement_t
+        else:
+            session_t = movement_t = math.nan
         return learned_targets(self._sources, inputs, now, self.cfg.safety.target_stale_s,
-                               now - self._mode_t0, self.movement_t)
+                               session_t, movement_t)
 
     def tick(self, now: float, positions: np.ndarray, velocities: np.ndarray,
              arm_age_s: float, inputs: Inputs, faulted: bool, hold: bool = False) -> TickOutput:

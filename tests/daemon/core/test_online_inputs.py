@@ -161,10 +161,31 @@ SCHEDULE = {"policy": {"joints": ["shoulder", "hand"], "learners": {"shoulder": 
 def test_a_scheduled_target_runs_on_the_session_clock() -> None:
     ctl = _controller(SCHEDULE)
     inp = Inputs(emg_t=100.0, glove_t=100.0, fingers=0.0)
-    got = [ctl.targets(inp, 100.0 + s)[0] for s in (0.0, 1.0, 2.0, 3.0, 5.0)]
+    got = []
+    for s in (0.0, 1.0, 2.0, 3.0, 5.0):
+        inp.emg_t = 100.0 + s
+        got.append(ctl.targets(inp, 100.0 + s)[0])
     assert got == pytest.approx([2.0, 2.5, 3.0, 2.5, 2.5])  # repeats with period 4 s
     ctl.set_mode(Mode.LEARN)                                  # a new mode: the clock restarts
+    inp.emg_t = 200.0
     assert ctl.targets(inp, 200.0)[0] == pytest.approx(2.0)
+
+
+def test_a_scheduled_target_stops_while_the_emg_is_stale() -> None:
+    """A script moves a joint nobody demonstrates: with the person's EMG lost it has no
+    target, so record mode does not teleoperate it and learning skips it."""
+    ctl = _controller(SCHEDULE)
+    ctl.set_mode(Mode.RECORD)
+    n = len(NAMES)
+    pos = np.full(n, 3.0)
+    inp = Inputs(emg_t=0.0, glove_t=0.0, fingers=0.7)
+    fresh = ctl.tick(0.0, pos, np.zeros(n), 0.0, inp, False)
+    assert np.isfinite(fresh.targets[0]) and fresh.gate.out[0] != 0.0  # toward 2.0 rad
+    stale_at = ctl.cfg.safety.emg_stale_s + 0.01
+    inp.glove_t = stale_at
+    stale = ctl.tick(stale_at, pos, np.zeros(n), 0.0, inp, False)
+    assert np.isnan(stale.targets[0]) and stale.gate.out[0] == 0.0
+    assert np.isfinite(stale.targets[1])  # the hand's glove target is fresh
 
 
 def test_a_scheduled_target_on_the_movement_clock() -> None:
@@ -177,8 +198,10 @@ def test_a_scheduled_target_on_the_movement_clock() -> None:
     ctl.tick(0.0, np.full(n, 3.0), np.zeros(n), 0.0, inp, False)
     assert ctl.movement_t == 0.0
     inp.emg_diff = 0.5                                        # a movement begins at t = 1
-    out = [ctl.tick(t, np.full(n, 3.0), np.zeros(n), 0.0, inp, False).targets[0]
-           for t in (1.0, 2.0, 3.0)]
+    out = []
+    for t in (1.0, 2.0, 3.0):
+        inp.emg_t = t
+        out.append(ctl.tick(t, np.full(n, 3.0), np.zeros(n), 0.0, inp, False).targets[0])
     assert ctl.movement_t == pytest.approx(2.0)
     assert out == pytest.approx([2.0, 2.5, 3.0])
 

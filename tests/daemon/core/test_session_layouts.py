@@ -58,7 +58,7 @@ async def test_learn_mode_replays_the_configured_learners(tmp_path: Path) -> Non
     rows = ticks(tmp_path)
     # The scripted shoulder target was teleoperated toward while the person demonstrated.
     learn = rows["mode"] == 1
-    assert np.isfinite(rows["target_shoulder"][learn]).all()
+    assert np.isfinite(rows["target_shoulder"][learn]).mean() > 0.9  # not before the EMG
     shoulder = rows["pos_shoulder"][learn]
     assert np.nanmax(shoulder) - np.nanmin(shoulder) > 0.2
     assert np.isfinite(rows["wrist_roll"][learn]).mean() > 0.9
