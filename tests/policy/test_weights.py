@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
@@ -357,7 +357,10 @@ def test_truncated_then_resealed_is_still_caught(
     # Exercises the zip/npy layer behind the trailer: a cut file given a fresh, valid trailer.
     path, _, good = saved
     cut = data.draw(st.integers(4, len(good) - 1))
-    path.write_bytes(W._seal(good[:cut] + W._TRAILER_PREFIX + b"0" * 64))
+    resealed = W._seal(good[:cut] + W._TRAILER_PREFIX + b"0" * 64)
+    # Cutting exactly the old trailer off and sealing again rebuilds the original file.
+    assume(resealed != good)
+    path.write_bytes(resealed)
     load_error(path)
 
 

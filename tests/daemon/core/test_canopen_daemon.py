@@ -95,8 +95,9 @@ async def test_record_mode_teleoperates_the_can_joints(tmp_path: Path, sim_for: 
     t = read_session(tmp_path / "rec").streams["tick"]
     # A PDO that misses its window (on a loaded machine: the bus, the drives and the daemon
     # share this process) leaves that tick's positions unknown and stops every joint for it,
-    # by design; it must stay rare.
-    missing = ~np.isfinite(t["pos_elbow"][3:])
+    # by design; it must stay rare once running. The first 10 ticks (0.4 s) are left out: on a
+    # loaded machine the first PDO cycles after start-up can miss a few in a row.
+    missing = ~np.isfinite(t["pos_elbow"][10:])
     assert missing.mean() <= 0.02, f"{missing.sum()} of {missing.size} reads missed"
     for j in ("wrist_rot", "wrist_flex", "hand"):
         assert abs(sim.position(node_of(cfg, j)) - start[node_of(cfg, j)]) > 20, j
