@@ -215,8 +215,8 @@ class Controller:
             self._target_prev[...] = np.nan
             return False
         pos_l = positions[self.learned]
-        roll_ok = now - inputs.roll_t <= self.cfg.safety.target_stale_s
-        values = self._state.values(inputs, inputs.roll if roll_ok else math.nan,
+        values = self._state.values(inputs,
+                                    inputs.roll_at(now, self.cfg.safety.target_stale_s),
                                     self.movement_t, positions, velocities)
         # A joint whose reply was missed this tick reads NaN: a learner whose state or reward
         # needs it is unknown, so it neither learns from this tick nor from the next (whose

@@ -55,6 +55,11 @@ class Inputs:
     fingers: float = math.nan
     glove_t: float = -math.inf
 
+    def roll_at(self, now: float, stale_s: float) -> float:
+        """The training-wrist roll, NaN once it is older than `stale_s` (the rule every user
+        of the roll applies: targets, learner states, the recording, the session's rows)."""
+        return self.roll if now - self.roll_t <= stale_s else math.nan
+
 
 @dataclass(frozen=True)
 class GlovePose:
@@ -158,9 +163,7 @@ def learned_targets(sources: TargetSources, inputs: Inputs, now: float, stale_s:
     older than ``stale_s`` or unknown. ``session_t`` (seconds since the mode began) and
     ``movement_t`` (the movement clock) are the clocks of scheduled targets."""
     glove_ok = now - inputs.glove_t <= stale_s
-    roll_ok = now - inputs.roll_t <= stale_s
-    return sources.one(inputs.pitch if glove_ok else math.nan,
-                       inputs.roll if roll_ok else math.nan,
+    return sources.one(inputs.pitch if glove_ok else math.nan, inputs.roll_at(now, stale_s),
                        inputs.fingers if glove_ok else math.nan, session_t, movement_t)
 
 

@@ -67,7 +67,7 @@ class SignalReader:
             elif what == "velocity":
                 out[k] = velocities[i]
             elif what == "wrist_roll":
-                out[k] = inputs.roll if now - inputs.roll_t <= self.stale_s else math.nan
+                out[k] = inputs.roll_at(now, self.stale_s)
             else:
                 out[k] = inputs.biceps if what == "emg_biceps" else inputs.triceps
         return out

@@ -128,8 +128,7 @@ class SessionRecording:
         else:
             row["emg_biceps"] = inputs.biceps
             row["emg_triceps"] = inputs.triceps
-            row["wrist_roll"] = (inputs.roll if now - inputs.roll_t <= self._roll_stale_s
-                                 else math.nan)
+            row["wrist_roll"] = inputs.roll_at(now, self._roll_stale_s)
         for k, (pos, vel, cmd_in, cmd_out, gate) in enumerate(self._per_joint):
             row[pos] = positions[k]
             row[vel] = velocities[k]
