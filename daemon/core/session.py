@@ -193,6 +193,11 @@ class Session:
                         self.link.send({"kind": "rows", "rows": rows})
                 await wait_stop(self._stop, _FEED_S)
             self._tg = None
+            # Stop the learner here rather than rely on this task being cancelled: Python
+            # 3.11's wait_for drops a cancellation that arrives as its awaitable completes
+            # (here: the stop event), and the task group would then wait for the learner's
+            # task for ever. Bounded: 0.3 s.
+            await self.link.close()
 
     def _ensure_learner(self) -> None:
         if not self._link_started and self._tg is not None:

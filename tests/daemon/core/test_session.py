@@ -267,6 +267,20 @@ async def test_the_learner_is_started_again_when_it_dies(tmp_path: Path) -> None
         await asyncio.wait_for(task, 30)
 
 
+async def test_the_session_stops_its_learner_without_being_cancelled(tmp_path: Path) -> None:
+    """Python 3.11's wait_for can drop a cancellation that arrives as the stop event is set;
+    the session must then still end, and take its learner process with it."""
+    d, _ = make_daemon(make_cfg(tmp_path, **FAST), Mode.LEARN, None, tmp_path)
+    d.controller.set_mode(Mode.LEARN, d.setup.new_bank())
+    d.session.dir.mkdir(parents=True, exist_ok=True)
+    session = asyncio.create_task(d.session.run())
+    await until(lambda: d.session.link.running, timeout=20)
+    pid = d.session.link.proc.pid
+    d.stop_event.set()  # the stop, and no cancellation
+    await asyncio.wait_for(session, 5)
+    assert not _alive(pid)
+
+
 def test_the_learner_dies_with_the_daemon(tmp_path: Path) -> None:
     conf = tmp_path / "c.toml"
     conf.write_text(dump_toml(make_cfg(tmp_path, daemon={"status_socket": str(tmp_path / "s.sock")},
